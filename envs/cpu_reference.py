@@ -1,0 +1,71 @@
+"""The keyframe controller on CPU MuJoCo (``mujoco.mj_step``): a reference for the MJX controller.
+
+Same interpolation, speed bounds and phases as ``TabletopEnv.execute``, in numpy, on a ``mujoco.MjData`` of the
+same model, so tests can check that behaviour (e.g. friction-only grasps) does not depend on MJX.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from envs import scene as scene_lib
+
+
+def _slerp(q0, q1, t):
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    th = math.acos(min(1.0, d))
+    if math.sin(th) < 1e-5:
+        q = (1 - t) * q0 + t * q1
+    else:
+        q = (math.sin((1 - t) * th) * q0 + math.sin(t * th) * q1) / math.sin(th)
+    return q / np.linalg.norm(q)
+
+
+def make_data(env, qpos: np.ndarray) -> mujoco.MjData:
+    """CPU MjData at a reset qpos from ``env.reset`` (mocap at the hand's pose, fingers open)."""
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos
+    d.mocap_pos[0] = qpos[env.hand_qpos : env.hand_qpos + 3]
+    d.mocap_quat[0] = qpos[env.hand_qpos + 3 : env.hand_qpos + 7]
+    d.ctrl[:2] = scene_lib.FINGER_TRAVEL
+    mujoco.mj_forward(m, d)
+    return d
+
+
+def step(env, d: mujoco.MjData, pos, quat, finger: float) -> None:
+    m = env.mj_model
+    d.mocap_pos[0] = pos
+    d.mocap_quat[0] = quat
+    d.ctrl[:2] = float(np.clip(finger, 0, 1)) * scene_lib.FINGER_TRAVEL
+    for _ in range(env.config.substeps):
+        mujoco.mj_step(m, d)
+
+
+def execute(env, d: mujoco.MjData, pos, quat, gripper_open: bool) -> None:
+    cfg = env.config
+    p0, q0 = d.mocap_pos[0].copy(), d.mocap_quat[0].copy()
+    p1 = np.asarray(pos, np.float64)
+    q1 = np.asarray(quat, np.float64)
+    q1 = q1 / np.linalg.norm(q1)
+    dist = np.linalg.norm(p1 - p0)
+    ang = 2 * math.acos(min(1.0, abs(float(np.dot(q0, q1)))))
+    need = math.ceil(max(dist / cfg.max_lin_speed, ang / cfg.max_ang_speed) / cfg.ctrl_dt - 1e-6)
+    n_move = min(need, cfg.max_move_frames)
+    n_path = max(need, 1)
+    was_open = d.ctrl[0] > 0.5 * scene_lib.FINGER_TRAVEL
+    f_new, f_old = (1.0 if gripper_open else 0.0), (1.0 if was_open else 0.0)
+    for t in range(cfg.frames_per_keyframe):
+        s = min(t + 1, n_move) / n_path
+        step(env, d, p0 + s * (p1 - p0), _slerp(q0, q1, s), f_new if t + 1 > n_move else f_old)
+
+
+def hold(env, d: mujoco.MjData, frames: int) -> None:
+    f = 1.0 if d.ctrl[0] > 0.5 * scene_lib.FINGER_TRAVEL else 0.0
+    for _ in range(frames):
+        step(env, d, d.mocap_pos[0].copy(), d.mocap_quat[0].copy(), f)

@@ -1,0 +1,75 @@
+"""Batched rollouts of keyframe sequences, and a cache of compiled env functions.
+
+Compiling MJX physics is the dominant cost on CPU (~30 s per distinct call site of ``mjx.step`` on 2 cores),
+so every caller (collection, tests, evaluation, notebooks) goes through ``compiled(env, ...)``: one jitted,
+vmapped executable per (env, function, batch size) in a process, and JAX's persistent compilation cache
+across processes (``enable_compilation_cache``).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from envs.world import Dense, KeyframeAction, State, TabletopEnv
+
+
+def enable_compilation_cache(path: str | None = None) -> str:
+    """Turn on JAX's persistent compilation cache (default: $JAX_COMPILATION_CACHE_DIR or ~/.cache/gem3d_jax/jax)."""
+    path = path or os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.expanduser("~/.cache/gem3d_jax/jax")
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
+def run_keyframes(env: TabletopEnv, state: State, keyframes: KeyframeAction) -> tuple[State, Dense]:
+    """Execute a (K,)-stacked KeyframeAction in order. Returns the final state and Dense with (K, T, ...)."""
+    return jax.lax.scan(env.execute, state, keyframes)
+
+
+def expert_episode(env: TabletopEnv, key: jax.Array, variation: jax.Array | None = None):
+    """Reset, run the task's scripted expert. Returns (initial state, final state, dense (K,T,...), keyframes)."""
+    s0 = env.reset(key, variation)
+    kfs = env.expert_keyframes(s0)
+    s1, dense = run_keyframes(env, s0, kfs)
+    return s0, s1, dense, kfs
+
+
+_CACHE: dict = {}
+
+
+def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
+    """``jax.jit(jax.vmap(f))`` for a named rollout function of ``env``, built once per process.
+
+    fn_name: 'reset' (keys (B,), variations (B,)) | 'execute' (states, keyframes) |
+             'expert' (keys, variations) -> (s0, s1, dense, kfs) | 'success' (states) |
+             'render' (states, rig, static height/width) | 'render_qpos' (qpos (B,nq), rig).
+    """
+    k = (id(env), fn_name, tuple(sorted(static.items())))
+    if k in _CACHE:
+        return _CACHE[k][1]
+    if fn_name == "reset":
+        f = jax.vmap(env.reset)
+    elif fn_name == "execute":
+        f = jax.vmap(env.execute)
+    elif fn_name == "expert":
+        f = jax.vmap(functools.partial(expert_episode, env))
+    elif fn_name == "success":
+        f = jax.vmap(env.success)
+    elif fn_name == "render":
+        h, w = static["height"], static["width"]
+        f = jax.vmap(lambda s, rig: env.render(s, rig, h, w), in_axes=(0, None))
+    elif fn_name == "render_qpos":
+        h, w = static["height"], static["width"]
+        f = jax.vmap(lambda q, rig: env.render_qpos(q, rig, h, w), in_axes=(0, None))
+    else:
+        raise KeyError(f"unknown rollout function {fn_name!r}")
+    jf = jax.jit(f)
+    _CACHE[k] = (env, jf)  # keep env alive so id() stays unique
+    return jf

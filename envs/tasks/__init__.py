@@ -1,0 +1,76 @@
+"""Task registry: the paper's six view-shift tasks in four scenes, plus the world's smoke task ``pick_block``.
+
+    from envs import tasks
+    env = tasks.load("close_jar")        # built once per (name, config) per process
+    tasks.ALL_TASKS                      # the six paper tasks
+    tasks.all_instructions()             # every instruction of every task and variation (the vocabulary)
+
+Tasks of one scene (``TASK_SCENES``) build the identical MJCF; only their layout, success check and expert
+differ. ``PRETRAIN_TASKS`` are the tasks whose trajectories feed pretraining (paper App. B: open_jar and
+meat_on_grill share scenes with close_jar and meat_off_grill but their trajectories stay unseen).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+ALL_TASKS: tuple[str, ...] = ("close_jar", "open_jar", "meat_off_grill", "meat_on_grill", "turn_tap", "phone_on_base")
+TASK_SCENES: dict[str, tuple[str, ...]] = {
+    "jars": ("close_jar", "open_jar"),
+    "grill": ("meat_off_grill", "meat_on_grill"),
+    "tap": ("turn_tap",),
+    "phone": ("phone_on_base",),
+}
+PRETRAIN_TASKS: tuple[str, ...] = ("close_jar", "meat_off_grill", "turn_tap", "phone_on_base")
+
+# name -> (module, class)
+_CLASSES: dict[str, tuple[str, str]] = {
+    "close_jar": ("envs.tasks.jars", "CloseJar"),
+    "open_jar": ("envs.tasks.jars", "OpenJar"),
+    "meat_off_grill": ("envs.tasks.grill", "MeatOffGrill"),
+    "meat_on_grill": ("envs.tasks.grill", "MeatOnGrill"),
+    "turn_tap": ("envs.tasks.tap", "TurnTap"),
+    "phone_on_base": ("envs.tasks.phone", "PhoneOnBase"),
+    "pick_block": ("envs.tasks.common", "PickBlockTask"),
+}
+LOADABLE: tuple[str, ...] = tuple(_CLASSES)
+
+_INSTANCES: dict = {}
+
+
+def task_class(name: str):
+    """The class of task ``name``; KeyError listing every loadable name for an unknown one."""
+    if name not in _CLASSES:
+        raise KeyError(f"unknown task {name!r}; tasks: {', '.join(ALL_TASKS)} (and the smoke task 'pick_block')")
+    mod, cls = _CLASSES[name]
+    return getattr(importlib.import_module(mod), cls)
+
+
+def load(name: str, config=None):
+    """The task ``name`` as a ``TabletopEnv`` (cached per (name, config): each task is built once per process).
+
+    config: an ``envs.world.WorldConfig`` or None (defaults). Raises KeyError listing the tasks for an unknown
+    name."""
+    cls = task_class(name)
+    k = (name, config)
+    if k not in _INSTANCES:
+        _INSTANCES[k] = cls(config)
+    return _INSTANCES[k]
+
+
+def scene_of(name: str) -> str:
+    """The scene ('jars', 'grill', 'tap', 'phone') of a paper task."""
+    for s, names in TASK_SCENES.items():
+        if name in names:
+            return s
+    raise KeyError(f"unknown task {name!r}; tasks: {', '.join(ALL_TASKS)}")
+
+
+def all_instructions() -> list[str]:
+    """Every instruction of every paper task and variation, in task then variation order (no duplicates)."""
+    out: list[str] = []
+    for name in ALL_TASKS:
+        for s in task_class(name).instructions_of():
+            if s not in out:
+                out.append(s)
+    return out

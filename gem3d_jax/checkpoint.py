@@ -1,0 +1,118 @@
+"""Orbax checkpoints with the config beside them.
+
+Layout of a run directory::
+
+    <workdir>/config.json          the full run config (gem3d_jax.config.to_dict), written atomically first
+    <workdir>/ckpt/<step>/...      orbax checkpoints (atomic: orbax finalises a step by renaming its temp dir)
+    <workdir>/metrics.jsonl        one JSON object per logged step (gem3d_jax.train_utils.MetricsLog)
+
+We use orbax's ``CheckpointManager`` with ``StandardSave`` / ``StandardRestore`` (the API Flax's own examples
+use; stable across orbax 0.12.x on both of our machines). Restores always go through an abstract target built
+from the live model, so a checkpoint whose arrays do not fit the model fails loudly; ``check_config`` refuses a
+run directory written under another config and names the mismatched fields.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from typing import Any, Sequence
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from gem3d_jax import config as config_lib
+
+
+class ConfigMismatchError(ValueError):
+    """A checkpoint was written under a config that differs in fields that matter."""
+
+
+def write_json_atomic(path: str, obj: Any) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=folder)
+    with os.fdopen(fd, "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=True, default=_json_default)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, jax.Array):
+        return np.asarray(o).tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def read_config_dict(workdir: str) -> dict | None:
+    p = os.path.join(workdir, "config.json")
+    if not os.path.exists(p):
+        return None
+    with open(p) as f:
+        return json.load(f)
+
+
+def check_config(workdir: str, cfg, ignore: Sequence[str] = ()) -> None:
+    """Raise ConfigMismatchError if ``workdir`` holds a config that differs from ``cfg`` outside ``ignore``."""
+    old = read_config_dict(workdir)
+    if old is None:
+        return
+    d = config_lib.diff(old, cfg, ignore=ignore)
+    if d:
+        raise ConfigMismatchError(
+            f"{workdir} was written under another config; mismatched fields: " + "; ".join(d)
+            + ". Use another --workdir, or pass the same settings."
+        )
+
+
+class Checkpointer:
+    """Save / restore pytrees of arrays at integer steps under ``<workdir>/ckpt``."""
+
+    def __init__(self, workdir: str, max_to_keep: int | None = None, keep_steps: Sequence[int] = ()):
+        self.workdir = os.path.abspath(workdir)
+        self.keep_steps = set(int(s) for s in keep_steps)
+        opts = ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep,
+            create=True,
+            should_keep_fn=(lambda s: s in self.keep_steps) if self.keep_steps else None,
+        )
+        self._mgr = ocp.CheckpointManager(os.path.join(self.workdir, "ckpt"), options=opts)
+
+    def save(self, step: int, tree: Any, force: bool = True) -> None:
+        self._mgr.save(int(step), args=ocp.args.StandardSave(tree), force=force)
+        self._mgr.wait_until_finished()
+
+    def all_steps(self) -> list[int]:
+        return sorted(self._mgr.all_steps())
+
+    def latest_step(self) -> int | None:
+        return self._mgr.latest_step()
+
+    def restore(self, target: Any, step: int | None = None) -> Any:
+        """Restore into the structure/shapes/dtypes of ``target`` (arrays or ShapeDtypeStructs)."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint under {self.workdir}/ckpt")
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+        try:
+            return self._mgr.restore(int(step), args=ocp.args.StandardRestore(abstract))
+        except Exception as e:
+            raise ValueError(f"cannot restore checkpoint step {step} of {self.workdir}: {type(e).__name__}: {e}") from e
+
+    def close(self) -> None:
+        self._mgr.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
