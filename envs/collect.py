@@ -154,15 +154,12 @@ def collect(
         ids = np.asarray(idx + [idx[-1]] * pad)
         keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(ids))
         var = jnp.asarray(ids % env.num_variations, jnp.int32)
-        if "expert" not in cache:
-            cache["expert"], stats.compile_s = _aot(expert, keys, var)
+        if "warm" not in cache:
+            stats.compile_s = expert.warmup(keys, var)
+            cache["warm"] = True
         t = time.perf_counter()
-        s0, s1, dense, kfs = cache["expert"](keys, var)
-        if "success" not in cache:
-            cache["success"], c = _aot(rollout.compiled(env, "success"), s1)
-            stats.compile_s += c
-            t += c
-        succ = np.asarray(cache["success"](s1))
+        s0, s1, dense, kfs = expert(keys, var)
+        succ = np.asarray(rollout.compiled(env, "success")(s1))
         jax.block_until_ready(dense)
         stats.run_s += time.perf_counter() - t
         d_np = {f: np.asarray(getattr(dense, f)) for f in dense.__dataclass_fields__}

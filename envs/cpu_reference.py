@@ -40,10 +40,13 @@ def make_data(env, qpos: np.ndarray) -> mujoco.MjData:
 
 def step(env, d: mujoco.MjData, pos, quat, finger: float) -> None:
     m = env.mj_model
-    d.mocap_pos[0] = pos
-    d.mocap_quat[0] = quat
+    n = env.config.substeps
+    p0, q0 = d.mocap_pos[0].copy(), d.mocap_quat[0].copy()
     d.ctrl[:2] = float(np.clip(finger, 0, 1)) * scene_lib.FINGER_TRAVEL
-    for _ in range(env.config.substeps):
+    for k in range(n):
+        s = (k + 1) / n
+        d.mocap_pos[0] = p0 + s * (np.asarray(pos) - p0)
+        d.mocap_quat[0] = _slerp(q0, np.asarray(quat, np.float64), s)
         mujoco.mj_step(m, d)
 
 

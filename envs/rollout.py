@@ -34,32 +34,76 @@ def run_keyframes(env: TabletopEnv, state: State, keyframes: KeyframeAction) -> 
 
 
 def expert_episode(env: TabletopEnv, key: jax.Array, variation: jax.Array | None = None):
-    """Reset, run the task's scripted expert. Returns (initial state, final state, dense (K,T,...), keyframes)."""
+    """Reset, run the task's scripted expert (one scene; a single traced program).
+    Returns (initial state, final state, dense (K,T,...), keyframes)."""
     s0 = env.reset(key, variation)
     kfs = env.expert_keyframes(s0)
     s1, dense = run_keyframes(env, s0, kfs)
     return s0, s1, dense, kfs
 
 
+class ExpertRunner:
+    """Batched expert episodes built from the env's *shared* compiled functions.
+
+    ``runner(keys (B,), variations (B,)) -> (s0, s1, dense (B,K,T,...), kfs (B,K,...))``. The keyframes are run
+    from Python, one batched ``execute`` call each, so the physics is compiled once per (env, batch size) and
+    shared with evaluation and every other user of ``compiled(env, 'execute')``; tracing the whole episode as
+    one program would compile the physics a second time (~1 min on a 2-core CPU) for no speed-up.
+    """
+
+    def __init__(self, env: TabletopEnv):
+        self.env = env
+        self.reset = compiled(env, "reset")
+        self.keyframes = compiled(env, "expert_keyframes")
+        self.execute = compiled(env, "execute")
+
+    def warmup(self, keys, variations) -> float:
+        """Compile everything for this batch size; returns the seconds spent compiling."""
+        import time
+
+        t = time.perf_counter()
+        s0 = self.reset(keys, variations)
+        kfs = self.keyframes(s0)
+        kf0 = jax.tree.map(lambda x: x[:, 0], kfs)
+        jax.block_until_ready(self.execute.lower(s0, kf0).compile())
+        jax.block_until_ready(compiled(self.env, "success").lower(s0).compile())
+        return time.perf_counter() - t
+
+    def __call__(self, keys, variations):
+        s0 = self.reset(keys, variations)
+        kfs = self.keyframes(s0)
+        K = jax.tree.leaves(kfs)[0].shape[1]
+        s, dense = s0, []
+        for k in range(K):
+            s, d = self.execute(s, jax.tree.map(lambda x: x[:, k], kfs))
+            dense.append(d)
+        dense = jax.tree.map(lambda *xs: jnp.stack(xs, 1), *dense)
+        return s0, s, dense, kfs
+
+
 _CACHE: dict = {}
 
 
 def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
-    """``jax.jit(jax.vmap(f))`` for a named rollout function of ``env``, built once per process.
+    """A batched function of ``env`` built once per process (``jax.jit(jax.vmap(f))`` unless noted).
 
-    fn_name: 'reset' (keys (B,), variations (B,)) | 'execute' (states, keyframes) |
-             'expert' (keys, variations) -> (s0, s1, dense, kfs) | 'success' (states) |
-             'render' (states, rig, static height/width) | 'render_qpos' (qpos (B,nq), rig).
+    fn_name: 'reset' (keys (B,), variations (B,)) | 'execute' (states, keyframes) | 'expert_keyframes' (states)
+             | 'expert' (keys, variations) -> (s0, s1, dense, kfs): an ``ExpertRunner`` (not one jitted program)
+             | 'success' (states) | 'render' (states, rig; static height/width) | 'render_qpos' (qpos (B,nq), rig).
     """
     k = (id(env), fn_name, tuple(sorted(static.items())))
     if k in _CACHE:
         return _CACHE[k][1]
+    if fn_name == "expert":
+        jf = ExpertRunner(env)
+        _CACHE[k] = (env, jf)
+        return jf
     if fn_name == "reset":
         f = jax.vmap(env.reset)
     elif fn_name == "execute":
         f = jax.vmap(env.execute)
-    elif fn_name == "expert":
-        f = jax.vmap(functools.partial(expert_episode, env))
+    elif fn_name == "expert_keyframes":
+        f = jax.vmap(env.expert_keyframes)
     elif fn_name == "success":
         f = jax.vmap(env.success)
     elif fn_name == "render":

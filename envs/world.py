@@ -274,15 +274,26 @@ class TabletopEnv:
         return State(data=data, key=key, variation=variation, info=info, frame=jnp.zeros((), jnp.int32))
 
     def step(self, state: State, action: ControlAction) -> State:
-        """One control frame: set the mocap target and finger command, run ``substeps`` physics steps."""
+        """One control frame: move the mocap target to ``action``'s pose and set the finger command.
+
+        The target moves linearly (slerp for orientation) over the frame's ``substeps`` physics steps rather than
+        jumping once per frame, so the welded hand moves smoothly and its velocity is the commanded one (a jump
+        would make it dash and rest within every frame, and PerAct's "stopped" rule would fire mid-move).
+        """
+        n = self.config.substeps
         finger = jnp.clip(action.finger, 0.0, 1.0) * scene_lib.FINGER_TRAVEL
         ctrl = state.data.ctrl.at[0].set(finger).at[1].set(finger)
-        data = state.data.replace(mocap_pos=action.pos[None], mocap_quat=action.quat[None], ctrl=ctrl)
+        p0, q0 = state.data.mocap_pos[0], state.data.mocap_quat[0]
+        data = state.data.replace(ctrl=ctrl)
 
-        def body(d, _):
+        def body(d, k):
+            s = (k + 1).astype(jnp.float32) / n
+            d = d.replace(
+                mocap_pos=(p0 + s * (action.pos - p0))[None], mocap_quat=slerp(q0, action.quat, s)[None]
+            )
             return mjx.step(self.mjx_model, d), None
 
-        data, _ = jax.lax.scan(body, data, None, length=self.config.substeps)
+        data, _ = jax.lax.scan(body, data, jnp.arange(n))
         return state.replace(data=data, frame=state.frame + 1)
 
     # ---------------------------------------------------------------- controller

@@ -17,22 +17,19 @@ def env():
     return PickBlock()
 
 
-def _pick_and_hold(env, key):
-    s0 = env.reset(key)
-    kfs = env.pick_keyframes(s0)
-    s1, dense = rollout.run_keyframes(env, s0, kfs)
-    s2 = env.hold(s1, int(round(1.0 / env.config.ctrl_dt)))  # hold 1 s
-    pos, _ = env.block_pose(s2)
-    return s0, dense, pos, env.success(s2), s1.data.mocap_pos[0]
-
-
 _pick = {}
 
 
 def pick_results(env):
+    """Pre-grasp, grasp, lift (the expert), then hold the lift pose for one macro step (2.5 s >= 1 s)."""
     if "r" not in _pick:
         keys = jax.random.split(jax.random.key(0), B)
-        _pick["r"] = jax.jit(jax.vmap(lambda k: _pick_and_hold(env, k)))(keys)
+        s0, s1, dense, kfs = rollout.compiled(env, "expert")(keys, np.zeros(B, np.int32))
+        hold = jax.tree.map(lambda x: x[:, -1], kfs)
+        assert env.config.frames_per_keyframe * env.config.ctrl_dt >= 1.0
+        s2, _ = rollout.compiled(env, "execute")(s1, hold)
+        pos, _ = jax.vmap(env.block_pose)(s2)
+        _pick["r"] = (s0, dense, pos, jax.vmap(env.success)(s2), s1.data.mocap_pos[:, 0])
     return _pick["r"]
 
 
@@ -92,7 +89,7 @@ def test_pick_and_lift_cpu_mujoco(env):
         kfs = env.pick_keyframes(jax.tree.map(lambda x: x[b], s0))
         for k in range(3):
             cpu_reference.execute(env, d, np.asarray(kfs.pos[k]), np.asarray(kfs.quat[k]), bool(kfs.gripper_open[k]))
-        cpu_reference.hold(env, d, 20)
+        cpu_reference.hold(env, d, int(round(1.0 / env.config.ctrl_dt)))
         ok += d.xpos[env.body_id("block")][2] > BLOCK_HALF + 0.08
     assert ok >= n - 1
 

@@ -72,6 +72,12 @@ class PickBlock(TabletopEnv):
             ignore_collisions=jnp.array([False, False, False]),
         )
 
+    def instruction(self, variation: int = 0) -> str:
+        return "pick up the red block"
+
+    def expert_keyframes(self, state: State, variation=None) -> KeyframeAction:
+        return self.pick_keyframes(state)
+
     def success(self, state: State) -> jax.Array:
         pos, _ = self.block_pose(state)
         return (pos[2] > BLOCK_HALF + 0.05) & self.is_grasped(state, self.geom_id("block"))
