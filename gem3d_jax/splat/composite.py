@@ -1,0 +1,109 @@
+"""Front-to-back compositing of one chunk of a depth-sorted tile list: the maths shared by the XLA tiled
+rasteriser and the Pallas kernel (written with jnp ops that both XLA and Pallas-Triton lower; every array is
+(B,), (P,) or (B, P) with B and P powers of two, as Triton needs).
+
+Per pixel p and Gaussian i of the list (front to back), as in gsplat / INRIA:
+  power = 0.5 (a dx^2 + c dy^2) + b dx dy with (dx, dy) = mean - pixel centre;
+  alpha = min(0.99, o exp(-power)); the pair is skipped (alpha := 0) if power < 0 or alpha < 1/255;
+  compositing stops at the first Gaussian whose inclusion would bring T to <= 1e-4 (it is excluded).
+Within a chunk T is carried in log space: log T_incl = log T + cumsum(log1p(-alpha)) (paper: gsplat runs a
+sequential product; the cumsum is the vectorised equivalent, equal to ~1e-6 relative), and "alive" = not yet
+stopped is the prefix where log T_incl > log 1e-4.
+
+Backward (recompute-based, no atomics): with w_i = alpha_i T_i, g_i = w_i (c_i . vC + z_i vD),
+G = C . vC + D . vD (the forward's outputs dotted with their cotangents) and T_N the final transmittance,
+  dL/dalpha_i = T_i (c_i . vC + z_i vD) - (G - sum_{j<=i} g_j + vT T_N) / (1 - alpha_i),
+then through the clamp (no gradient where o exp(-power) > 0.99) to power, opacity, conic and mean; the
+per-pair gradients are summed over the pixels of the tile, giving one gradient row per intersection.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from gem3d_jax.splat.types import ALPHA_THRESHOLD, LOG_T_THRESHOLD, MAX_ALPHA
+
+
+def pixel_centres(tile_x, tile_y, tile_size: int):
+    """(P,) x and y pixel-centre coordinates of a tile (P = tile_size^2, row-major inside the tile)."""
+    p = jnp.arange(tile_size * tile_size, dtype=jnp.int32)
+    col = p % tile_size
+    row = p // tile_size
+    px = (tile_x * tile_size + col).astype(jnp.float32) + 0.5
+    py = (tile_y * tile_size + row).astype(jnp.float32) + 0.5
+    return px, py
+
+
+def _alpha(f, kvalid, px, py):
+    """Per-pair quantities of a chunk. f: 10 arrays (B,); kvalid: (B,) bool; px, py: (P,)."""
+    mx, my, ca, cb, cc, op = f[0], f[1], f[2], f[3], f[4], f[5]
+    dx = mx[:, None] - px[None, :]
+    dy = my[:, None] - py[None, :]
+    power = 0.5 * (ca[:, None] * dx * dx + cc[:, None] * dy * dy) + cb[:, None] * dx * dy
+    e = jnp.exp(-power)
+    raw = op[:, None] * e
+    alpha = jnp.minimum(MAX_ALPHA, raw)
+    ok = kvalid[:, None] & (power >= 0.0) & (alpha >= ALPHA_THRESHOLD)
+    alpha = jnp.where(ok, alpha, 0.0)
+    return dx, dy, e, raw, alpha, ok
+
+
+def _transmittance(alpha, logT, done):
+    """log T bookkeeping of a chunk. Returns (alive (B,P) bool, T_excl (B,P), new logT, new done)."""
+    l = jnp.log1p(-alpha)
+    logT_incl = logT[None, :] + jnp.cumsum(l, axis=0)
+    alive = (logT_incl > LOG_T_THRESHOLD) & (done[None, :] < 0.5)
+    T_excl = jnp.exp(logT_incl - l)
+    new_logT = logT + jnp.sum(jnp.where(alive, l, 0.0), axis=0)
+    n_alive = jnp.sum(alive.astype(jnp.int32), axis=0)
+    new_done = jnp.where(n_alive < alive.shape[0], 1.0, done)
+    return alive, T_excl, new_logT, new_done
+
+
+def fwd_chunk(f, kvalid, px, py, state):
+    """One chunk of the forward. state = (logT, done, Cr, Cg, Cb, D), each (P,) float32; returns the new state."""
+    logT, done, Cr, Cg, Cb, D = state
+    _, _, _, _, alpha, _ = _alpha(f, kvalid, px, py)
+    alive, T_excl, logT, done = _transmittance(alpha, logT, done)
+    w = jnp.where(alive, alpha * T_excl, 0.0)
+    Cr = Cr + jnp.sum(w * f[6][:, None], axis=0)
+    Cg = Cg + jnp.sum(w * f[7][:, None], axis=0)
+    Cb = Cb + jnp.sum(w * f[8][:, None], axis=0)
+    D = D + jnp.sum(w * f[9][:, None], axis=0)
+    return logT, done, Cr, Cg, Cb, D
+
+
+def bwd_chunk(f, kvalid, px, py, state, cot):
+    """One chunk of the backward.
+
+    state = (logT, done, cumg), each (P,); cot = (vr, vg, vb, vd, G, TvT), each (P,): cotangents of C and D,
+    G = C . vC + D . vD and T_final * vT. Returns (10 gradient rows (B,), new state).
+    """
+    logT, done, cumg = state
+    vr, vg, vb, vd, G, TvT = cot
+    mx, my, ca, cb, cc, op, r, g, b, z = f
+    dx, dy, e, raw, alpha, ok = _alpha(f, kvalid, px, py)
+    alive, T_excl, logT, done = _transmittance(alpha, logT, done)
+    w = jnp.where(alive & ok, alpha * T_excl, 0.0)
+    cdot = r[:, None] * vr[None, :] + g[:, None] * vg[None, :] + b[:, None] * vb[None, :] + z[:, None] * vd[None, :]
+    gp = w * cdot
+    rest = G[None, :] + TvT[None, :] - cumg[None, :] - jnp.cumsum(gp, axis=0)  # colour behind i (+ the T term)
+    dalpha = T_excl * cdot - rest / (1.0 - alpha)
+    # Only pairs that were composited, on the unclamped branch of alpha = min(0.99, o exp(-power)).
+    dalpha = jnp.where((w > 0.0) & (raw <= MAX_ALPHA), dalpha, 0.0)
+    d_op = jnp.sum(e * dalpha, axis=1)
+    dpow = -op[:, None] * e * dalpha  # d alpha / d power = -o exp(-power)
+    sx = jnp.sum(dpow * dx, axis=1)
+    sy = jnp.sum(dpow * dy, axis=1)
+    d_ca = 0.5 * jnp.sum(dpow * dx * dx, axis=1)
+    d_cb = jnp.sum(dpow * dx * dy, axis=1)
+    d_cc = 0.5 * jnp.sum(dpow * dy * dy, axis=1)
+    d_mx = ca * sx + cb * sy  # d power / d mean = conic (mean - pixel)
+    d_my = cb * sx + cc * sy
+    d_r = jnp.sum(w * vr[None, :], axis=1)
+    d_g = jnp.sum(w * vg[None, :], axis=1)
+    d_b = jnp.sum(w * vb[None, :], axis=1)
+    d_z = jnp.sum(w * vd[None, :], axis=1)
+    cumg = cumg + jnp.sum(gp, axis=0)
+    grads = (d_mx, d_my, d_ca, d_cb, d_cc, d_op, d_r, d_g, d_b, d_z)
+    return grads, (logT, done, cumg)

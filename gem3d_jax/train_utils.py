@@ -1,0 +1,116 @@
+"""Shared training-loop utilities: metrics JSONL, the NaN guard, device meshes and batch sharding.
+
+Train steps are plain ``jax.jit`` functions whose batch axis is sharded over a 1-D ``('data',)`` mesh with
+``NamedSharding`` (parameters and optimizer state replicated); the same code runs on 1..N devices. No pmap.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A NaN or Inf loss: training stops, naming the step, the scene(s) and the last good checkpoint."""
+
+
+def check_finite(metrics: dict, step: int, scenes: Sequence[Any], last_checkpoint: int | None, workdir: str) -> None:
+    bad = {k: float(v) for k, v in metrics.items() if np.ndim(v) == 0 and not math.isfinite(float(v))}
+    if bad:
+        ck = f"step {last_checkpoint} in {workdir}/ckpt" if last_checkpoint is not None else "none saved yet"
+        raise NonFiniteLossError(
+            f"non-finite loss at step {step} ({bad}) on scene(s) {list(scenes)}; last good checkpoint: {ck}"
+        )
+
+
+class MetricsLog:
+    """Append-only JSONL of per-step metrics; on resume, lines past the resumed step are dropped."""
+
+    def __init__(self, path: str, resume_step: int | None = None):
+        self.path = path
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        if resume_step is not None and os.path.exists(path):
+            keep = []
+            with open(path) as f:
+                for line in f:
+                    try:
+                        if json.loads(line).get("step", -1) <= resume_step:
+                            keep.append(line)
+                    except json.JSONDecodeError:
+                        break  # a torn last line from an interrupted run
+            with open(path, "w") as f:
+                f.writelines(keep)
+        elif resume_step is None and os.path.exists(path):
+            os.remove(path)
+        self._f = open(path, "a")
+
+    def write(self, step: int, metrics: dict, **extra) -> None:
+        row = {"step": int(step), "time": time.time(), **extra}
+        for k, v in metrics.items():
+            a = np.asarray(v)
+            row[k] = float(a) if a.ndim == 0 else a.tolist()
+        self._f.write(json.dumps(row) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def read_metrics(path: str) -> list[dict]:
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+# ------------------------------------------------------------------------------------------- devices
+
+
+def make_mesh(num_devices: int | None = None) -> Mesh:
+    """A 1-D ('data',) mesh over the first ``num_devices`` devices (default: all visible)."""
+    devs = jax.devices()
+    n = len(devs) if num_devices in (None, 0, -1) else int(num_devices)
+    if n < 1 or n > len(devs):
+        raise ValueError(f"--devices {num_devices}: {len(devs)} device(s) visible ({[str(d) for d in devs]})")
+    return Mesh(np.asarray(devs[:n]), ("data",))
+
+
+def data_sharding(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P("data"))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P())
+
+
+def shard_batch(batch: Any, mesh: Mesh) -> Any:
+    """Put every array's leading (batch) axis on the mesh's 'data' axis (it must divide evenly)."""
+    n = mesh.devices.size
+    sh = data_sharding(mesh)
+
+    def put(x):
+        x = jnp.asarray(x) if not isinstance(x, jax.Array) else x
+        if x.ndim == 0:
+            return jax.device_put(x, replicated(mesh))
+        if x.shape[0] % n:
+            raise ValueError(f"batch axis {x.shape[0]} is not divisible by {n} devices")
+        return jax.device_put(x, sh)
+
+    return jax.tree.map(put, batch)
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    return jax.device_put(tree, replicated(mesh))
+
+
+def lambda_schedule(step: jax.Array | int, total_steps: int, values: Sequence[float]) -> jax.Array:
+    """Piecewise-constant schedule over equal parts of training: values[i] during [i, i+1) * total/len."""
+    vals = jnp.asarray(values, jnp.float32)
+    i = jnp.clip((jnp.asarray(step) * len(values)) // max(total_steps, 1), 0, len(values) - 1)
+    return vals[i]
