@@ -1,0 +1,129 @@
+"""Observation -> tokens: the policy's voxel encoder (PerAct style, freshly initialised) and the sequence builder.
+
+Fresh encoder (``VoxelEncoder``), per scene:
+  front-view points (H, W, 3) world metres + rgb (H, W, 3) in [0, 1] + valid (H, W)
+  -> crop to the scene bounds -> PerAct's 10-channel occupancy volume (D, D, D, 10)
+  -> Conv3D 1x1 (10 -> C_v) + leaky ReLU = d0 (D, D, D, C_v)            [PerAct: C_v = im_channels = 64]
+  -> Conv3D k=p, stride p (C_v -> C_v) + leaky ReLU = token grid (G, G, G, C_v), G = D / p   [paper: 100/5 = 20]
+
+Pretrain-finetune encoder (``ExtractorEncoder``): the pretrained ``Extractor3D`` itself, trained end to end:
+  F (D, D, D, 128) -> patchify_mean to (G, G, G, 128) -> Linear to C_v = tokens; d0 = Conv 1x1 (128 -> C_v)(F).
+
+Sequence (``ObservationEncoder``): proprio (4,) -> Dense(4 -> C_v) + leaky ReLU, tiled over the G^3 tokens and
+concatenated (token width C = 2 C_v, PerAct's ``input_dim_before_seq``); L language tokens are prepended and a
+learned positional encoding (L + G^3, C) is added to the whole sequence (PerAct's ``lang_fusion_type='seq'``).
+
+Activations: leaky ReLU with slope 0.02 and no normalisation, as PerAct (``helpers/network_utils.py``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from gem3d_jax import geometry as geo
+from gem3d_jax.policy.perceiver import fan_in_uniform
+
+__all__ = ["LRELU_SLOPE", "lrelu", "voxelize_batch", "VoxelEncoder", "ExtractorEncoder", "ObservationEncoder",
+           "patchify_mean_batch"]
+
+LRELU_SLOPE = 0.02
+
+
+def lrelu(x: jax.Array) -> jax.Array:
+    """PerAct's activation: leaky ReLU, negative slope 0.02."""
+    return jax.nn.leaky_relu(x, LRELU_SLOPE)
+
+
+def voxelize_batch(rgb: jax.Array, points: jax.Array, valid: jax.Array, bounds: np.ndarray, D: int) -> jax.Array:
+    """rgb (B, H, W, 3) [0, 1], points (B, H, W, 3) world metres, valid (B, H, W) bool -> (B, D, D, D, 10).
+
+    Pixels outside the scene bounds are cropped (masked) here, so callers need not crop first.
+    """
+    b = points.shape[0]
+    pts = points.reshape(b, -1, 3).astype(jnp.float32)
+    col = rgb.reshape(b, -1, 3).astype(jnp.float32)
+    m = valid.reshape(b, -1).astype(bool) & geo.in_bounds(pts, bounds)
+    bnd = jnp.asarray(bounds, jnp.float32)
+    return jax.vmap(lambda p, c, k: geo.occupancy_volume(p, c, k, bnd, D))(pts, col, m)
+
+
+def patchify_mean_batch(volume: jax.Array, p: int) -> jax.Array:
+    """(B, D, D, D, C) -> (B, D/p, D/p, D/p, C) by average pooling over p^3 blocks (``geometry.patchify_mean``)."""
+    return jax.vmap(lambda v: geo.patchify_mean(v, p))(volume)
+
+
+class VoxelEncoder(nnx.Module):
+    """PerAct's fresh voxel encoder. (rgb, points, valid) batched -> (d0 (B,D,D,D,C_v), grid (B,G,G,G,C_v))."""
+
+    def __init__(self, D: int, patch: int, bounds: np.ndarray, voxel_dim: int, in_channels: int = 10, *,
+                 dtype=jnp.float32, rngs: nnx.Rngs):
+        self.D, self.patch = int(D), int(patch)
+        self.bounds = tuple(float(v) for v in np.asarray(bounds, np.float32).reshape(-1))  # static, (2, 3) flat
+        self.pre = nnx.Conv(in_channels, voxel_dim, (1, 1, 1), dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        # paper: "patchify", PerAct Conv3D k=5 s=5; we use k=s=p with VALID padding (D must be divisible by p).
+        self.patchify = nnx.Conv(voxel_dim, voxel_dim, (patch,) * 3, strides=(patch,) * 3, padding="VALID",
+                                 dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+
+    def __call__(self, rgb: jax.Array, points: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+        vol = voxelize_batch(rgb, points, valid, np.asarray(self.bounds, np.float32).reshape(2, 3), self.D)
+        d0 = lrelu(self.pre(vol))
+        grid = lrelu(self.patchify(d0))
+        return d0, grid
+
+
+class ExtractorEncoder(nnx.Module):
+    """Pretrain-finetune ablation: the pretrained 3D extractor is the encoder, fine-tuned end to end.
+
+    ``extractor(rgb, points, valid) -> (F (B, D, D, D, C_f), aux)``. Returns d0 = lrelu(Conv1x1(F)) (B,D,D,D,C_v)
+    and grid = lrelu(Linear(patchify_mean(F))) (B, G, G, G, C_v).
+    """
+
+    def __init__(self, extractor: nnx.Module, D: int, patch: int, feat_dim: int, voxel_dim: int, *,
+                 dtype=jnp.float32, rngs: nnx.Rngs):
+        self.D, self.patch, self.feat_dim = int(D), int(patch), int(feat_dim)
+        self.extractor = extractor
+        self.d0_proj = nnx.Conv(feat_dim, voxel_dim, (1, 1, 1), dtype=dtype, kernel_init=fan_in_uniform,
+                                rngs=rngs)
+        self.tok_proj = nnx.Linear(feat_dim, voxel_dim, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+
+    def __call__(self, rgb: jax.Array, points: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+        F, _ = self.extractor(rgb, points, valid)
+        if F.shape[1:] != (self.D,) * 3 + (self.feat_dim,):
+            raise ValueError(f"the extractor's volume is {tuple(F.shape[1:])}, the policy expects "
+                             f"{(self.D,) * 3 + (self.feat_dim,)} (PolicyConfig.D, teacher_dim)")
+        d0 = lrelu(self.d0_proj(F))
+        grid = lrelu(self.tok_proj(patchify_mean_batch(F, self.patch)))
+        return d0, grid
+
+
+class ObservationEncoder(nnx.Module):
+    """Builds the Perceiver's input sequence.
+
+    Call: rgb (B,H,W,3), points (B,H,W,3), valid (B,H,W), proprio (B,4), lang_ids (B,L) int32, lang_mask (B,L)
+      -> dict(d0 (B,D,D,D,C_v), x_t (B,T,C) the token grid before language/positions (GEM3D's x_t),
+              seq (B,L+T,C) with positions added, seq_mask (B,L+T) bool), T = G^3, C = 2 C_v.
+    """
+
+    def __init__(self, volume_encoder: nnx.Module, language: nnx.Module, *, grid: int, voxel_dim: int,
+                 proprio_dim: int, lang_len: int, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.volume = volume_encoder
+        self.language = language
+        self.grid, self.lang_len = int(grid), int(lang_len)
+        token_dim = 2 * voxel_dim
+        self.proprio = nnx.Linear(proprio_dim, voxel_dim, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        # PerAct: learnable positional encoding over the whole sequence, ~N(0, 1).
+        self.pos = nnx.Param(jax.random.normal(rngs.params(), (self.lang_len + self.grid ** 3, token_dim)))
+
+    def __call__(self, rgb, points, valid, proprio, lang_ids, lang_mask) -> dict:
+        d0, grid = self.volume(rgb, points, valid)
+        b = grid.shape[0]
+        g = grid.reshape(b, -1, grid.shape[-1])  # (B, T, C_v), token order = C-order over (x, y, z)
+        p = lrelu(self.proprio(proprio.astype(jnp.float32)))  # (B, C_v)
+        x_t = jnp.concatenate([g, jnp.broadcast_to(p[:, None, :].astype(g.dtype), g.shape)], axis=-1)
+        lang, lmask = self.language(lang_ids, lang_mask)
+        seq = jnp.concatenate([lang.astype(x_t.dtype), x_t], axis=1) + self.pos[...].astype(x_t.dtype)
+        seq_mask = jnp.concatenate([lmask.astype(bool), jnp.ones(g.shape[:2], bool)], axis=1)
+        return dict(d0=d0, x_t=x_t, seq=seq, seq_mask=seq_mask)

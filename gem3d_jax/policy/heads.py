@@ -1,0 +1,103 @@
+"""PerAct's action heads, decoding a_t from the Perceiver's output grid x_{t+1} (lineage §2.3, §2.5).
+
+Translation (``TranslationHead``): the token grid (G, G, G, C) is upsampled to the voxel grid (D = G p), concatenated
+with the encoder's d0 (skip), Conv3D k3 (-> C_v) + leaky ReLU = the final volume u, then Conv3D k3 (-> 1) gives one
+logit per voxel, (D, D, D). Upsampling modes:
+  ``'peract'``: Conv3D k=p (C -> final_dim) + lrelu -> trilinear x p -> Conv3D k=p (final_dim -> final_dim) + lrelu
+               (PerAct's ``Conv3DUpsampleBlock``; at D=100 the second conv alone is ~1 TFLOP forward);
+  ``'transpose'``: one transposed Conv3D k=p, stride p (C -> final_dim) + lrelu (ours; ~60x cheaper at D=100).
+Convolutions use zero 'SAME' padding (PerAct: replicate padding; we chose zeros, the voxel grid's empty space is 0).
+
+Rotation / gripper / collision (``ActionMLP``): features = [spatial softmax (3 C) + global max-pool (C)] of d0, of
+x_{t+1} (as a grid) and of u, concatenated -> Dense 256 -> Dense final_dim -> Dense 3 x 72 + 2 + 2 logits (PerAct).
+The L2 option (``action_head='l2'``) skips the translation decoder and regresses a 9-vector
+[xyz normalised to [-1, 1] in the bounds (3), quaternion wxyz (4), gripper open (1), ignore collisions (1)] from the
+features of d0 and x_{t+1}.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from gem3d_jax.policy.encoder import lrelu
+from gem3d_jax.policy.perceiver import fan_in_uniform
+
+__all__ = ["spatial_softmax_3d", "global_max_pool", "pooled_features", "TranslationHead", "ActionMLP", "L2_DIM"]
+
+L2_DIM = 9
+
+
+def spatial_softmax_3d(x: jax.Array, temperature: float = 0.01) -> jax.Array:
+    """x (B, X, Y, Z, C) -> (B, 3 C): per channel, the softmax(x / temperature)-weighted mean position.
+
+    Positions are in [-1, 1] per axis (linspace over the cells); output order [x_1..x_C, y_1..y_C, z_1..z_C].
+    """
+    b, nx, ny, nz, c = x.shape
+    logits = (x.astype(jnp.float32) / temperature).reshape(b, nx * ny * nz, c)
+    w = jax.nn.softmax(logits, axis=1)  # (B, P, C)
+    gx, gy, gz = jnp.meshgrid(jnp.linspace(-1.0, 1.0, nx), jnp.linspace(-1.0, 1.0, ny), jnp.linspace(-1.0, 1.0, nz),
+                              indexing="ij")
+    pos = jnp.stack([gx.reshape(-1), gy.reshape(-1), gz.reshape(-1)], axis=0)  # (3, P)
+    e = jnp.einsum("dp,bpc->bdc", pos, w)  # (B, 3, C)
+    return e.reshape(b, 3 * c)
+
+
+def global_max_pool(x: jax.Array) -> jax.Array:
+    """(B, X, Y, Z, C) -> (B, C)."""
+    return jnp.max(x.astype(jnp.float32), axis=(1, 2, 3))
+
+
+def pooled_features(volumes: list[jax.Array], temperature: float) -> jax.Array:
+    """Concatenates [spatial softmax, max-pool] of each (B, X, Y, Z, C_i) volume -> (B, sum 4 C_i)."""
+    feats = []
+    for v in volumes:
+        feats += [spatial_softmax_3d(v, temperature), global_max_pool(v)]
+    return jnp.concatenate(feats, axis=-1)
+
+
+class TranslationHead(nnx.Module):
+    """(x grid (B, G, G, G, C), d0 (B, D, D, D, C_v)) -> (logits (B, D, D, D) float32, u (B, D, D, D, C_v))."""
+
+    def __init__(self, token_dim: int, voxel_dim: int, final_dim: int, patch: int, upsample: str = "peract", *,
+                 dtype=jnp.float32, rngs: nnx.Rngs):
+        if upsample not in ("peract", "transpose"):
+            raise ValueError(f"upsample must be 'peract' or 'transpose', got {upsample!r}")
+        self.patch, self.upsample = int(patch), upsample
+        k = (patch,) * 3
+        if upsample == "peract":
+            self.up_a = nnx.Conv(token_dim, final_dim, k, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+            self.up_b = nnx.Conv(final_dim, final_dim, k, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        else:
+            self.up_t = nnx.ConvTranspose(token_dim, final_dim, k, strides=k, padding="VALID", dtype=dtype,
+                                          kernel_init=fan_in_uniform, rngs=rngs)
+        self.final = nnx.Conv(voxel_dim + final_dim, voxel_dim, (3, 3, 3), dtype=dtype, kernel_init=fan_in_uniform,
+                              rngs=rngs)
+        self.trans = nnx.Conv(voxel_dim, 1, (3, 3, 3), dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+
+    def __call__(self, x_grid: jax.Array, d0: jax.Array) -> tuple[jax.Array, jax.Array]:
+        b, g = x_grid.shape[0], x_grid.shape[1]
+        D = g * self.patch
+        if self.upsample == "peract":
+            h = lrelu(self.up_a(x_grid))
+            h = jax.image.resize(h, (b, D, D, D, h.shape[-1]), method="trilinear")
+            h = lrelu(self.up_b(h))
+        else:
+            h = lrelu(self.up_t(x_grid))
+        u = lrelu(self.final(jnp.concatenate([d0.astype(h.dtype), h], axis=-1)))
+        logits = self.trans(u)[..., 0].astype(jnp.float32)
+        return logits, u
+
+
+class ActionMLP(nnx.Module):
+    """features (B, F) -> (B, out_dim): Dense hidden + lrelu -> Dense final_dim + lrelu -> Dense out_dim (PerAct)."""
+
+    def __init__(self, feat_dim: int, hidden: int, final_dim: int, out_dim: int, *, dtype=jnp.float32,
+                 rngs: nnx.Rngs):
+        self.fc0 = nnx.Linear(feat_dim, hidden, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        self.fc1 = nnx.Linear(hidden, final_dim, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        self.out = nnx.Linear(final_dim, out_dim, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+
+    def __call__(self, feats: jax.Array) -> jax.Array:
+        return self.out(lrelu(self.fc1(lrelu(self.fc0(feats))))).astype(jnp.float32)

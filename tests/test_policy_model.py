@@ -1,0 +1,374 @@
+"""Tests of the GEM3D policy: tokenizer, encoder, PerceiverIO, heads, distillation, train step, agent core.
+
+Tiny shapes on CPU (PolicyConfig.tiny: D=16, p=4 -> 64 tokens, 32 latents x 64, depth 1). The frozen teacher is
+a tiny stand-in with the ``Extractor3D`` call signature (rgb, points, valid) -> (F (B, D, D, D, 128), aux).
+Jitted functions are built once per module (fixtures) and reused.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from gem3d_jax import geometry as geo
+from gem3d_jax.policy import agent_core, distill, labels as lab, language, train_step as ts_mod
+from gem3d_jax.policy.encoder import ObservationEncoder, VoxelEncoder
+from gem3d_jax.policy.heads import ActionMLP, TranslationHead, spatial_softmax_3d
+from gem3d_jax.policy.model import PolicyConfig, PolicyModel
+from gem3d_jax.policy.perceiver import PerceiverIO, fan_in_uniform
+
+SENTENCES = ["close the red jar", "take the steak off the grill", "turn left tap", "put the phone on the base"]
+H = W = 12
+B = 2
+OVERFIT_STEPS = 60  # at lr 3e-3 the two samples are fitted after ~30 steps
+
+
+class StandInExtractor(nnx.Module):
+    """Tiny teacher with Extractor3D's call signature: occupancy volume -> Conv3D 1x1 -> (B, D, D, D, 128)."""
+
+    def __init__(self, D: int, bounds, dim: int = 128, *, rngs: nnx.Rngs):
+        self.D = D
+        self.bounds = tuple(float(x) for x in np.asarray(bounds).reshape(-1))
+        self.conv = nnx.Conv(10, dim, (1, 1, 1), kernel_init=fan_in_uniform, rngs=rngs)
+
+    def __call__(self, rgb, points, valid):
+        b = points.shape[0]
+        bnd = jnp.asarray(self.bounds, jnp.float32).reshape(2, 3)
+        vol = jax.vmap(lambda p, c, m: geo.occupancy_volume(p, c, m, bnd, self.D))(
+            points.reshape(b, -1, 3), rgb.reshape(b, -1, 3), valid.reshape(b, -1))
+        return jnp.tanh(self.conv(vol)), {}
+
+
+def _scene(rng: np.random.Generator, bounds: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A synthetic front-view cloud (H, W, 3): a table plane plus a blob around ``target``; colours (H, W, 3)."""
+    lo, hi = bounds
+    pts = rng.uniform(lo, hi, size=(H, W, 3)).astype(np.float32)
+    pts[: H // 2, :, 2] = 0.0  # table top
+    pts[H // 2:] = target + rng.normal(0, 0.03, size=(H - H // 2, W, 3)).astype(np.float32)
+    rgb = rng.uniform(0, 1, size=(H, W, 3)).astype(np.float32)
+    return pts, rgb
+
+
+def make_batch(cfg: PolicyConfig, tok: language.Tokenizer, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    bnd = cfg.bounds_array
+    targets = np.array([[0.10, -0.05, 0.12], [-0.12, 0.08, 0.20]], np.float32)[:B]
+    eulers = np.array([[180.0, 0.0, 30.0], [175.0, 10.0, -60.0]], np.float32)[:B]
+    quats = np.asarray(geo.euler_xyz_to_quat(jnp.asarray(eulers), degrees=True))
+    scenes = [_scene(rng, bnd, t) for t in targets]
+    nexts = [_scene(rng, bnd, t + np.array([0, 0, 0.1], np.float32)) for t in targets]
+    ids, mask = tok.encode_batch(SENTENCES[:B])
+    return dict(
+        rgb=np.stack([s[1] for s in scenes]), points=np.stack([s[0] for s in scenes]),
+        valid=np.ones((B, H, W), bool),
+        next_rgb=np.stack([s[1] for s in nexts]), next_points=np.stack([s[0] for s in nexts]),
+        next_valid=np.ones((B, H, W), bool),
+        proprio=np.array([[1.0, 0.04, 0.04, 1.0], [0.0, 0.0, 0.0, 0.5]], np.float32)[:B],
+        lang_ids=ids, lang_mask=mask,
+        action_pos=targets, action_quat=quats,
+        action_grip=np.array([0, 1], np.int32)[:B], action_coll=np.array([1, 0], np.int32)[:B],
+    )
+
+
+@pytest.fixture(scope="module")
+def tok():
+    return language.Tokenizer(SENTENCES, max_len=8)
+
+
+@pytest.fixture(scope="module")
+def cfg(tok):
+    # augment off: the overfit check below is about fitting the labels; augmentation is tested on its own.
+    # weight_decay 0: then Adam's first update is -lr * sign(grad) elementwise, so "every parameter moved in step 1"
+    # is "every parameter had a nonzero gradient".
+    return PolicyConfig.tiny(vocab_size=tok.vocab_size, lr=3e-3, weight_decay=0.0, augment=False,
+                             total_steps=OVERFIT_STEPS)
+
+
+@pytest.fixture(scope="module")
+def batch(cfg, tok):
+    return {k: jnp.asarray(v) for k, v in make_batch(cfg, tok).items()}
+
+
+@pytest.fixture(scope="module")
+def teacher(cfg):
+    t = StandInExtractor(cfg.D, cfg.bounds, cfg.teacher_dim, rngs=nnx.Rngs(7))
+    return nnx.split(t)
+
+
+@pytest.fixture(scope="module")
+def init(cfg):
+    """One initialised policy shared by the tests (its TrainState is copied before a donating step eats it)."""
+    model = PolicyModel(cfg, rngs=nnx.Rngs(0))
+    graphdef, state = ts_mod.init_train_state(model, cfg)
+    return graphdef, state
+
+
+def fresh(state):
+    return jax.tree.map(jnp.copy, state)
+
+
+@pytest.fixture(scope="module")
+def forward(init):
+    graphdef, _ = init
+    return jax.jit(lambda params, rest, *a: nnx.merge(graphdef, params, rest)(*a))
+
+
+def obs_args(batch):
+    return [batch[k] for k in ("rgb", "points", "valid", "proprio", "lang_ids", "lang_mask")]
+
+
+@pytest.fixture(scope="module")
+def trained(cfg, batch, teacher, init):
+    """Builds the multi-step train step once, runs 3 calls (trace count) then more (overfit)."""
+    graphdef, state0 = init
+    state = fresh(state0)
+    step = ts_mod.make_train_step(graphdef, cfg, teacher)
+    key = jax.random.key(0)
+    first, states = [], []
+    for _ in range(3):
+        state, m = step(state, batch, key)
+        first.append(jax.device_get(m))
+        states.append(fresh(state.params) if not states else None)
+    traces_after_3 = step.trace_count()
+    for _ in range(OVERFIT_STEPS - 3):
+        state, m = step(state, batch, key)
+    return dict(graphdef=graphdef, state=state, first=first, last=jax.device_get(m), traces=traces_after_3,
+                step=step, params_after_1=states[0])
+
+
+# ------------------------------------------------------------------------------------------------ language
+def test_tokenizer_vocab_encode_decode(tok):
+    assert tok.vocab[0] == language.PAD
+    words = {w for s in SENTENCES for w in s.split()}
+    assert tok.vocab_size == len(words) + 1
+    ids, mask = tok.encode("Close the RED jar")
+    assert ids.shape == (8,) and ids.dtype == np.int32 and mask.tolist() == [True] * 4 + [False] * 4
+    assert tok.decode(ids, mask) == "close the red jar"
+    assert language.Tokenizer.from_dict(tok.to_dict()).vocab == tok.vocab
+    with pytest.raises(language.UnknownWordError, match=r"'blue'.*vocabulary has %d" % tok.vocab_size):
+        tok.encode("close the blue jar")
+    with pytest.raises(ValueError, match="max_len"):
+        tok.encode(" ".join(["the"] * 9))
+
+
+def test_precomputed_text_features(tok, tmp_path):
+    rng = np.random.default_rng(0)
+    feats = {s: rng.normal(size=(len(s.split()) + 2, 5)).astype(np.float32) for s in SENTENCES}
+    path = tmp_path / "text.npz"
+    np.savez(path, **feats)
+    table = language.load_text_features(path, tok)
+    assert table.feats.shape == (4, 8, 5) and table.mask[0].sum() == len(SENTENCES[0].split()) + 2
+    mod = language.PrecomputedTextFeatures(table, 12, rngs=nnx.Rngs(0))
+    ids, mask = tok.encode_batch([SENTENCES[2], SENTENCES[0]])
+    x, m = mod(jnp.asarray(ids), jnp.asarray(mask))
+    assert x.shape == (2, 8, 12)
+    np.testing.assert_array_equal(np.asarray(m), table.mask[[2, 0]])
+    want = np.asarray(mod.proj(jnp.asarray(table.feats[2])))
+    np.testing.assert_allclose(np.asarray(x[0]), want, rtol=1e-5, atol=1e-5)
+    np.savez(tmp_path / "missing.npz", **{SENTENCES[0]: feats[SENTENCES[0]]})
+    with pytest.raises(KeyError, match="no features"):
+        language.load_text_features(tmp_path / "missing.npz", tok)
+
+
+# ------------------------------------------------------------------------------------------------ config
+def test_config_validation_and_roundtrip(cfg):
+    assert PolicyConfig.from_dict(cfg.to_dict()) == cfg
+    assert (cfg.grid, cfg.num_tokens, cfg.token_dim, cfg.rot_bins) == (4, 64, 32, 72)
+    paper = PolicyConfig.paper()
+    assert (paper.num_tokens, paper.seq_len, paper.num_latents, paper.latent_dim) == (8000, 8077, 2048, 512)
+    assert PolicyConfig.default().num_tokens == 1728
+    with pytest.raises(ValueError, match="divisible"):
+        PolicyConfig.tiny(D=18)
+    with pytest.raises(ValueError, match="distill"):
+        PolicyConfig.tiny(distill="two_step")
+    with pytest.raises(KeyError, match="nope"):
+        cfg.replace(nope=1)
+
+
+# ------------------------------------------------------------------------------------------------ parts
+def _shape(x):
+    return jax.tree.map(lambda a: tuple(a.shape), x)
+
+
+def test_part_shapes(cfg, batch):
+    """Shapes of every part (abstract evaluation: nothing is initialised or compiled)."""
+    rb = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in batch.items()}
+
+    def parts():
+        rngs = nnx.Rngs(1)
+        vox = VoxelEncoder(cfg.D, cfg.patch, cfg.bounds_array, cfg.voxel_dim, rngs=rngs)
+        lang = language.LearnedLanguageEncoder(cfg.vocab_size, cfg.max_lang_len, cfg.token_dim, rngs=rngs)
+        enc = ObservationEncoder(vox, lang, grid=4, voxel_dim=cfg.voxel_dim, proprio_dim=4, lang_len=8, rngs=rngs)
+        e = enc(*[batch[k] for k in ("rgb", "points", "valid", "proprio", "lang_ids", "lang_mask")])
+        per = PerceiverIO(cfg.token_dim, 32, 64, 2, 2, 32, 1, 32, 4, rngs=rngs)
+        out, lat = per(e["seq"], e["seq_mask"])
+        grid = out[:, 8:].reshape(B, 4, 4, 4, cfg.token_dim)
+        heads = {m: TranslationHead(cfg.token_dim, cfg.voxel_dim, 8, 4, m, rngs=rngs)(grid, e["d0"])
+                 for m in ("peract", "transpose")}
+        mlp = ActionMLP(40, 16, 8, 220, rngs=rngs)(jnp.ones((B, 40)))
+        return e, out, lat, heads, mlp
+
+    del rb
+    e, out, lat, heads, mlp = jax.eval_shape(parts)
+    Cv, C = cfg.voxel_dim, cfg.token_dim
+    assert e["d0"].shape == (B, 16, 16, 16, Cv)
+    assert e["x_t"].shape == (B, 64, C) and e["seq"].shape == (B, 72, C) and e["seq_mask"].shape == (B, 72)
+    assert out.shape == (B, 72, C) and lat.shape == (B, 32, 64)
+    for logits, u in heads.values():
+        assert logits.shape == (B, 16, 16, 16) and logits.dtype == jnp.float32 and u.shape == (B, 16, 16, 16, Cv)
+    assert mlp.shape == (B, 220)
+    # spatial softmax: one hot cell at (x=0, y=4, z=2) of a 5^3 grid -> its [-1, 1] coordinates
+    v = jnp.zeros((1, 5, 5, 5, 1)).at[0, 0, 4, 2, 0].set(1.0)
+    np.testing.assert_allclose(np.asarray(spatial_softmax_3d(v, 0.001))[0], [-1.0, 1.0, 0.0], atol=1e-4)
+
+
+def test_model_outputs_masking_and_bf16(cfg, batch, init, forward):
+    graphdef, state = init
+    out = forward(state.params, state.rest, *obs_args(batch))
+    assert out.trans.shape == (B, 16, 16, 16) and out.rot.shape == (B, 3, 72)
+    assert out.grip.shape == (B, 2) and out.coll.shape == (B, 2) and out.l2 is None
+    assert out.x_t.shape == out.x_next.shape == (B, 64, cfg.token_dim)
+    assert out.z_t.shape == out.z_next.shape == (B, 64, 128)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(out))
+    # a padding token (mask False) cannot change anything: swap its id
+    ids = batch["lang_ids"].at[:, 7].set(3)
+    out2 = forward(state.params, state.rest, *obs_args(dict(batch, lang_ids=ids)))
+    np.testing.assert_array_equal(np.asarray(out2.x_next), np.asarray(out.x_next))
+    # ... while a real token does
+    out3 = forward(state.params, state.rest, *obs_args(dict(batch, lang_ids=batch["lang_ids"].at[:, 0].set(3))))
+    assert float(jnp.max(jnp.abs(out3.x_next - out.x_next))) > 1e-3
+    # bfloat16 matmuls: the same parameters (float32) under a bf16 graph; logits stay float32 and close
+    gd16 = nnx.split(nnx.eval_shape(lambda: PolicyModel(cfg.replace(dtype="bfloat16"), rngs=nnx.Rngs(0))))[0]
+    out16 = jax.jit(lambda p, r, *a: nnx.merge(gd16, p, r)(*a))(state.params, state.rest, *obs_args(batch))
+    assert out16.trans.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(out16.trans)))
+    corr = np.corrcoef(np.asarray(out16.trans).ravel(), np.asarray(out.trans).ravel())[0, 1]
+    assert corr > 0.98
+    # L2 head variant: shapes only
+    l2 = jax.eval_shape(lambda: PolicyModel(cfg.replace(action_head="l2", distill="none"), rngs=nnx.Rngs(0))(
+        *obs_args(batch)))
+    assert l2.trans is None and l2.l2.shape == (B, 9) and l2.z_t is None
+    with pytest.raises(ValueError, match="proprio"):
+        forward(state.params, state.rest, *obs_args(batch)[:3], jnp.zeros((B, 3)), *obs_args(batch)[4:])
+
+
+# ------------------------------------------------------------------------------------------------ distillation
+def test_distill_terms_values_and_lambda():
+    x = jax.random.normal(jax.random.key(0), (2, 10, 8))
+    same = distill.distill_terms(x, x, x, x)
+    opp = distill.distill_terms(x, -x, x, -x)
+    np.testing.assert_allclose([float(same["distill_t"]), float(same["distill_next"])], [0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose([float(opp["distill_t"]), float(opp["distill_next"])], [2.0, 2.0], atol=1e-6)
+    assert float(distill.distill_terms(x, 3.0 * x)["distill"]) == pytest.approx(0.0, abs=1e-6)  # scale-free
+    single = distill.distill_terms(x, -x)
+    assert float(single["distill_next"]) == 0.0 and float(single["distill"]) == pytest.approx(2.0)
+    # 6 values over 1200 steps: a new value every 200 steps; past the end the last value stays
+    lam = [float(distill.distill_lambda(s, 1200)) for s in (0, 199, 200, 599, 600, 1199, 5000)]
+    np.testing.assert_allclose(lam, [1.0, 1.0, 0.5, 0.3, 0.2, 0.05, 0.05])
+
+
+def test_teacher_gradient_is_exactly_zero(cfg, batch, teacher, init):
+    graphdef, state = init
+    t_gd, t_state = teacher
+    loss = functools.partial(ts_mod.compute_loss, graphdef=graphdef, teacher_graphdef=t_gd, cfg=cfg)
+    g_fn = jax.jit(jax.grad(lambda p, t: loss(p, state.rest, t, batch, jax.random.key(1), jnp.int32(0))[0],
+                            argnums=(0, 1)))
+    g_pol, g_teach = g_fn(state.params, t_state)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(g_pol))
+    assert float(optax_norm(g_pol)) > 0
+    t_leaves = jax.tree.leaves(g_teach)
+    assert t_leaves and all(float(jnp.max(jnp.abs(x))) == 0.0 for x in t_leaves)
+
+
+def optax_norm(tree):
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
+
+
+# ------------------------------------------------------------------------------------------------ train step
+def test_train_step_compiles_once_and_overfits(trained, cfg, batch, init):
+    assert trained["traces"] == 1
+    assert trained["step"].trace_count() == 1  # still one after all the calls
+    m0 = trained["first"][0]
+    for k in ("loss", "loss_trans", "loss_rot", "loss_grip", "loss_coll", "distill_t", "distill_next", "distill",
+              "distill_lambda", "acc_trans", "acc_trans_1vox", "acc_rot", "acc_grip", "acc_coll", "grad_norm",
+              "param_norm", "update_norm", "lr", "aug_ok"):
+        assert np.isfinite(m0[k]), k
+    assert m0["distill_lambda"] == 1.0 and m0["grad_norm"] > 0 and 0 < m0["distill_t"] < 2
+    # every policy parameter got a nonzero gradient in step 1 (weight decay 0: Adam moves it iff grad != 0), except
+    # embeddings of words not in the batch and positional encodings of padding positions (masked out)
+    moved = {k: np.asarray(a[...]) != np.asarray(b[...])
+             for (k, a), (_, b) in zip(nnx.to_flat_state(init[1].params), nnx.to_flat_state(trained["params_after_1"]))}
+    used_words = np.unique(np.asarray(batch["lang_ids"])[np.asarray(batch["lang_mask"])])
+    used_pos = np.asarray(batch["lang_mask"]).any(0)
+    assert moved.pop(("encoder", "language", "embed", "embedding"))[used_words].all()
+    assert moved.pop(("encoder", "language", "pos"))[used_pos].all()
+    seq_pos = moved.pop(("encoder", "pos"))
+    assert seq_pos[8:].all() and seq_pos[:8][used_pos].all() and not seq_pos[:8][~used_pos].any()
+    unmoved = [k for k, v in moved.items() if not v.all()]
+    assert not unmoved, unmoved
+    last = trained["last"]
+    assert last["loss"] < 0.5 * m0["loss"]
+    assert float(last["distill_lambda"]) == pytest.approx(0.05)  # last step of total_steps -> the 6th value
+    # deterministic check after training: argmax translation == label voxel, rotation bins within +-1
+    act = agent_core.make_act_fn(trained["graphdef"], cfg)
+    obs = {k: batch[k] for k in agent_core.OBS_KEYS}
+    pos, quat, grip, coll = act((trained["state"].params, trained["state"].rest), obs)
+    assert pos.shape == (B, 3) and quat.shape == (B, 4) and grip.shape == coll.shape == (B,)
+    want = lab.encode_action(batch["action_pos"], batch["action_quat"], batch["action_grip"], batch["action_coll"],
+                             cfg.bounds_array, cfg.D)
+    got = lab.encode_action(pos, quat, grip, coll, cfg.bounds_array, cfg.D)
+    np.testing.assert_array_equal(np.asarray(got.trans_idx), np.asarray(want.trans_idx))
+    assert np.all(np.asarray(lab.rot_bin_distance(got.rot_bins, want.rot_bins, 72)) <= 1)
+    np.testing.assert_array_equal(np.asarray(grip), np.asarray(batch["action_grip"]).astype(bool))
+    np.testing.assert_array_equal(np.asarray(coll), np.asarray(batch["action_coll"]).astype(bool))
+
+
+def test_step_with_augmentation_vmaps_over_seeds(cfg, batch, teacher, init):
+    """Augmentation on, a seed axis (two train states, two keys) through the step: traced abstractly (compiling a
+    seed-vmapped step on CPU costs a minute; the augmentation's numbers are tested in test_labels.py)."""
+    graphdef, state = init
+    states = jax.tree.map(lambda a: jax.ShapeDtypeStruct((2,) + a.shape, a.dtype), state)
+    step = ts_mod.make_train_step(graphdef, cfg.replace(augment=True), teacher)
+    keys = jax.random.split(jax.random.key(5), 2)
+    new, m = jax.eval_shape(jax.vmap(step.pure, in_axes=(0, None, 0, None)), states, batch, keys, teacher[1])
+    assert m["loss"].shape == (2,) and m["aug_ok"].shape == (2,) and new.step.shape == (2,)
+    assert jax.tree.structure(new) == jax.tree.structure(states)
+
+
+def test_pretrain_finetune_trains_the_extractor(tok, batch):
+    cfg = PolicyConfig.tiny(vocab_size=tok.vocab_size, distill="pretrain_finetune", action_head="l2")
+    with pytest.raises(ValueError, match="extractor"):
+        PolicyModel(cfg, rngs=nnx.Rngs(0))
+    ext = StandInExtractor(cfg.D, cfg.bounds, rngs=nnx.Rngs(2))
+    model = PolicyModel(cfg, rngs=nnx.Rngs(0), extractor=ext)
+    graphdef, state = ts_mod.init_train_state(model, cfg)
+    with pytest.raises(ValueError, match="teacher"):
+        ts_mod.make_train_step(graphdef, cfg, (graphdef, state.params))
+    loss = functools.partial(ts_mod.compute_loss, graphdef=graphdef, teacher_graphdef=None, cfg=cfg)
+    g = jax.jit(jax.grad(lambda p: loss(p, state.rest, None, batch, jax.random.key(0), jnp.int32(0))[0]))(
+        state.params)
+    g_ext = g["encoder"]["volume"]["extractor"]
+    assert jax.tree.leaves(g_ext) and all(float(jnp.max(jnp.abs(x))) > 0 for x in jax.tree.leaves(g_ext))
+
+
+def test_teacher_checks_and_batch_validation(cfg, batch, tok):
+    class T:
+        D, bounds = 16, cfg.bounds
+    ts_mod.check_teacher_config(T, cfg)
+    T.D = 32
+    with pytest.raises(ValueError, match="D=32"):
+        ts_mod.check_teacher_config(T, cfg)
+    nb = {k: np.asarray(v) for k, v in batch.items()}
+    ts_mod.validate_batch(nb, cfg)
+    with pytest.raises(KeyError, match="next_points"):
+        ts_mod.validate_batch({k: v for k, v in nb.items() if k != "next_points"}, cfg)
+    bad = dict(nb, points=nb["points"].copy())
+    bad["points"][1, 2, 3, 0] = np.nan
+    with pytest.raises(ValueError, match=r"points.*NaN.*\[1, 2, 3, 0\]"):
+        ts_mod.validate_batch(bad, cfg)
+    with pytest.raises(ValueError, match="lang_ids"):
+        ts_mod.validate_batch(dict(nb, lang_ids=nb["lang_ids"].astype(np.float32)), cfg)
