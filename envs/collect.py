@@ -212,5 +212,7 @@ def collect(
         bar.update(len(idx))
         bar.set_postfix(success=f"{stats.succeeded}/{stats.attempted}")
     bar.close()
-    stats.compile_s += cache.get("render_compile_s", 0.0)
+    rc = cache.get("render_compile_s", 0.0)  # compiled inside the first batch's timed region
+    stats.compile_s += rc
+    stats.run_s -= rc
     return stats

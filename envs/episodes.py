@@ -77,6 +77,9 @@ def write_atomic(path: str, arrays: dict[str, Any]) -> str:
             np.savez_compressed(f, **{k: np.asarray(v) for k, v in arrays.items()})
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; datasets are meant to be shared
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

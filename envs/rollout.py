@@ -89,7 +89,8 @@ def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
 
     fn_name: 'reset' (keys (B,), variations (B,)) | 'execute' (states, keyframes) | 'expert_keyframes' (states)
              | 'expert' (keys, variations) -> (s0, s1, dense, kfs): an ``ExpertRunner`` (not one jitted program)
-             | 'success' (states) | 'render' (states, rig; static height/width) | 'render_qpos' (qpos (B,nq), rig).
+             | 'success' (states) | 'render' (states, rig; static height/width) | 'render_rigs' (states, rigs (B,...))
+             | 'proprio' (states, keyframe index) | 'render_qpos' (qpos (B,nq), rig).
     """
     k = (id(env), fn_name, tuple(sorted(static.items())))
     if k in _CACHE:
@@ -109,6 +110,11 @@ def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
     elif fn_name == "render":
         h, w = static["height"], static["width"]
         f = jax.vmap(lambda s, rig: env.render(s, rig, h, w), in_axes=(0, None))
+    elif fn_name == "render_rigs":  # one rig per scene: K (B,V,3,3), cam2world (B,V,4,4)
+        h, w = static["height"], static["width"]
+        f = jax.vmap(lambda s, rig: env.render(s, rig, h, w), in_axes=(0, 0))
+    elif fn_name == "proprio":
+        f = jax.vmap(env.proprio, in_axes=(0, None))
     elif fn_name == "render_qpos":
         h, w = static["height"], static["width"]
         f = jax.vmap(lambda q, rig: env.render_qpos(q, rig, h, w), in_axes=(0, None))

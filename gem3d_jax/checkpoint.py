@@ -78,13 +78,10 @@ class Checkpointer:
     """Save / restore pytrees of arrays at integer steps under ``<workdir>/ckpt``."""
 
     def __init__(self, workdir: str, max_to_keep: int | None = None, keep_steps: Sequence[int] = ()):
+        """``max_to_keep=None`` keeps every saved step (the trainers save only at chosen steps)."""
         self.workdir = os.path.abspath(workdir)
         self.keep_steps = set(int(s) for s in keep_steps)
-        opts = ocp.CheckpointManagerOptions(
-            max_to_keep=max_to_keep,
-            create=True,
-            should_keep_fn=(lambda s: s in self.keep_steps) if self.keep_steps else None,
-        )
+        opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
         self._mgr = ocp.CheckpointManager(os.path.join(self.workdir, "ckpt"), options=opts)
 
     def save(self, step: int, tree: Any, force: bool = True) -> None:

@@ -1,0 +1,81 @@
+"""Train a GEM3D policy (PerceiverIO latent dynamics + multi-step distillation) from demonstrations, then evaluate.
+
+    python -m experiments.policy --task meat_on_grill                    # tiny preset: CPU, ~2 minutes
+    python -m experiments.policy --tasks phone_on_base,meat_on_grill,turn_tap --preset default
+    python -m experiments.policy --task turn_tap --policy.distill none    # PerAct-style baseline
+    python -m experiments.policy --task turn_tap --teacher runs/pretrain_default --train.steps 5000
+
+With no --teacher the preset's pretraining run is used (and trained first if missing); missing demonstrations are
+collected. Writes checkpoints at 80% and 100% of training, config.json, tokenizer.json, metrics.jsonl, and
+eval.json (success on a few episodes of the train view) to --workdir.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default=None)
+    p.add_argument("--tasks", default=None, help="comma list: one multi-task policy")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "default", "paper"])
+    p.add_argument("--workdir", default=None)
+    p.add_argument("--teacher", default=None, help="pretraining run directory")
+    p.add_argument("--no-eval", action="store_true")
+    args, rest = p.parse_known_args(argv)
+    from experiments import configs
+    from gem3d_jax import config as config_lib
+
+    run = configs.policy_preset(args.preset)
+    tasks = args.tasks or args.task or "meat_on_grill"
+    tasks = tuple(t.strip() for t in tasks.split(",") if t.strip())
+    import envs
+
+    for t in tasks:
+        envs.load(t)  # unknown task: KeyError listing the tasks, before any work
+    run = dataclasses.replace(run, data=dataclasses.replace(run.data, tasks=tasks))
+    run = config_lib.apply_overrides(run, rest)
+    if args.teacher:
+        run = dataclasses.replace(run, teacher=args.teacher)
+    if args.workdir:
+        run = dataclasses.replace(run, workdir=args.workdir)
+    elif run.workdir == configs.policy_preset(args.preset).workdir:
+        run = dataclasses.replace(run, workdir=f"{run.workdir}_{'-'.join(tasks)}_{run.policy.distill}")
+    return args, run
+
+
+def main(argv=None) -> int:
+    from envs.rollout import enable_compilation_cache
+
+    enable_compilation_cache()
+    args, run = parse(sys.argv[1:] if argv is None else argv)
+    from gem3d_jax.policy import train as train_lib
+
+    summary = train_lib.train(run)
+    l = summary["last"] or {}
+    print(f"trained {summary['steps']} steps on {summary['transitions']} transitions in {summary['wall_s']:.1f} s; "
+          f"loss {l.get('loss', float('nan')):.3f}, translation acc (+-1 voxel) {l.get('acc_trans_1vox', float('nan')):.2f},"
+          f" rotation acc (+-1 bin) {l.get('acc_rot', float('nan')):.2f}; workdir {run.workdir}", flush=True)
+    if not args.no_eval and run.eval.episodes > 0:
+        from experiments.evaluate import evaluate_checkpoint
+        from gem3d_jax.checkpoint import write_json_atomic
+
+        rows = []
+        for task in run.data.tasks:
+            for shift in run.eval.shifts:
+                r = evaluate_checkpoint(run.workdir, task, shift, episodes=run.eval.episodes,
+                                        max_keyframes=run.eval.max_keyframes, batch_size=run.eval.batch_size,
+                                        seed=run.eval.seed, strip=os.path.join(run.workdir, f"eval_{task}_{shift}.png"))
+                rows.append(r)
+                print(f"eval {task} shift={shift}: success {r['success']:.2f} "
+                      f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}] over {r['episodes']} episodes", flush=True)
+        write_json_atomic(os.path.join(run.workdir, "eval.json"), rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,159 @@
+"""Closed-loop, view-shift evaluation (paper §4.1, Tables 1-3): many episodes in one vmapped rollout.
+
+Each episode: reset with a variation (spread evenly), render the policy camera (the train view, or the front view
+rotated about the robot base by an azimuth sampled per episode with a fixed seed, ``envs.cameras``), predict a
+keyframe, execute it with the controller, repeat up to ``max_keyframes`` times or until success (an episode that
+succeeds is frozen, as RLBench terminates it). Success rates come with a 95% Wilson interval.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import cameras, rollout
+from envs.cameras import Rig
+
+
+@dataclasses.dataclass
+class EvalResult:
+    task: str
+    shift: str
+    successes: np.ndarray  # (N,) bool
+    steps: np.ndarray  # (N,) keyframes used (max_keyframes if never succeeded)
+    azimuths: np.ndarray  # (N,) degrees
+    variations: np.ndarray  # (N,)
+    frames: np.ndarray | None = None  # (n_show, K+1, H, W, 3) uint8 policy-camera frames of a few episodes
+    actions: np.ndarray | None = None  # (N, K, 3) executed keyframe positions
+
+    @property
+    def rate(self) -> float:
+        return float(np.mean(self.successes)) if len(self.successes) else float("nan")
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return wilson_interval(int(np.sum(self.successes)), len(self.successes))
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion k/n."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def episode_rigs(shift: str | float, n: int, height: int, width: int, seed: int) -> tuple[Rig, np.ndarray]:
+    """Per-episode front rigs: K (n,1,3,3), cam2world (n,1,4,4), and their azimuths (degrees).
+
+    ``shift``: 'none' | 'moderate' | 'large' (sampled with ``seed``) or a number (one exact azimuth for all)."""
+    if isinstance(shift, (int, float)) and not isinstance(shift, bool):
+        az = np.full(n, float(shift))
+    else:
+        az = cameras.sample_shift_azimuths(np.random.default_rng(seed), str(shift), n)
+    return cameras.shifted_front_rigs(az, height, width), az
+
+
+def _select(done, old, new):
+    return jax.tree.map(lambda a, b: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), old, new)
+
+
+def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, shift: str | float = "none",
+                 height: int = 64, width: int = 64, max_keyframes: int = 25, seed: int = 1000,
+                 batch_size: int = 16, show: int = 0) -> EvalResult:
+    """Evaluate ``agent`` on ``num_episodes`` episodes of ``env``; ``show`` episodes' frames are kept."""
+    if num_episodes <= 0:
+        raise ValueError(f"num_episodes must be positive, got {num_episodes}")
+    reset = rollout.compiled(env, "reset")
+    execute = rollout.compiled(env, "execute")
+    success = rollout.compiled(env, "success")
+    render = rollout.compiled(env, "render_rigs", height=height, width=width)
+    proprio = rollout.compiled(env, "proprio")
+    rigs_all, az_all = episode_rigs(shift, num_episodes, height, width, seed + 7)
+    succ_all, steps_all, var_all, frames_all, acts_all = [], [], [], [], []
+    B = min(batch_size, num_episodes)
+    for start in range(0, num_episodes, B):
+        ids = np.arange(start, min(start + B, num_episodes))
+        n = len(ids)
+        pad = np.concatenate([ids, np.repeat(ids[-1:], B - n)])
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(jnp.asarray(pad))
+        var = jnp.asarray(pad % env.num_variations, jnp.int32)
+        rigs = jax.tree.map(lambda a: a[pad], rigs_all)
+        s = reset(keys, var)
+        if hasattr(agent, "begin"):
+            agent.begin(s)
+        ids_np, mask_np = _lang(agent, [instruction_of(int(v)) for v in np.asarray(var)])
+        done = jnp.zeros((B,), bool)
+        used = np.full(B, max_keyframes)
+        frames, acts = [], []
+        for k in range(max_keyframes):
+            obs = render(s, rigs)
+            rgb = obs.rgb[:, 0]
+            frames.append(np.asarray(jnp.clip(rgb * 255, 0, 255).astype(jnp.uint8))[: min(show, B)])
+            o = {"rgb": rgb, "depth": obs.depth[:, 0], "K": rigs.K[:, 0], "cam2world": rigs.cam2world[:, 0],
+                 "proprio": proprio(s, jnp.float32(k)), "lang_ids": ids_np, "lang_mask": mask_np}
+            action = agent.act(o, keyframe_index=k)
+            acts.append(np.asarray(action.pos))
+            s_new, _ = execute(s, action)
+            ok = success(s_new)
+            s = _select(done, s, s_new)
+            newly = np.asarray(ok & ~done)
+            used[newly] = k + 1
+            done = done | ok
+            if bool(jnp.all(done)):
+                break
+        if show:
+            frames.append(np.asarray(jnp.clip(render(s, rigs).rgb[:, 0] * 255, 0, 255).astype(jnp.uint8))[: min(show, B)])
+            frames_all.append(np.stack(frames, 1))
+            show = max(0, show - B)
+        succ_all.append(np.asarray(done)[:n])
+        steps_all.append(used[:n])
+        var_all.append(np.asarray(var)[:n])
+        a = np.stack(acts, 1)[:n]
+        if a.shape[1] < max_keyframes:
+            a = np.concatenate([a, np.repeat(a[:, -1:], max_keyframes - a.shape[1], 1)], 1)
+        acts_all.append(a)
+    return EvalResult(
+        task=task, shift=str(shift), successes=np.concatenate(succ_all), steps=np.concatenate(steps_all),
+        azimuths=np.asarray(az_all), variations=np.concatenate(var_all),
+        frames=np.concatenate(frames_all) if frames_all else None, actions=np.concatenate(acts_all),
+    )
+
+
+def _lang(agent, sentences):
+    if hasattr(agent, "encode_instructions"):
+        ids, mask = agent.encode_instructions(sentences)
+        return jnp.asarray(ids, jnp.int32), jnp.asarray(mask, bool)
+    return jnp.zeros((len(sentences), 1), jnp.int32), jnp.ones((len(sentences), 1), bool)
+
+
+def write_strip(path: str, frames: np.ndarray, title: str = "") -> None:
+    """A PNG frame strip: rows = episodes, columns = keyframe steps (policy camera)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n, T = frames.shape[:2]
+    T = min(T, 10)
+    fig, axes = plt.subplots(n, T, figsize=(1.3 * T, 1.3 * n), squeeze=False)
+    for i in range(n):
+        for t in range(T):
+            axes[i, t].imshow(frames[i, t])
+            axes[i, t].set_xticks([])
+            axes[i, t].set_yticks([])
+            if i == 0:
+                axes[i, t].set_title(f"k={t}", fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

@@ -1,0 +1,171 @@
+"""Held-out evaluation of a pretraining run (paper Table 5 / App. C.2).
+
+For held-out frames (episodes never trained on) the model sees the single *front* view and predicts points and
+Gaussians. We report
+
+* Chamfer-L2 (m^2, both directions summed) of the final points against the full fused cloud of the frame's
+  9 recorded views (cropped to the bounds);
+* PSNR / SSIM of the splatted Gaussians on 18 virtual cameras that were never supervised
+  (``envs.cameras.novel_rig``), against ground truth re-rendered from the stored qpos by the envs ray caster;
+* input dependence: the matrix Chamfer(pred_a, gt_b) over held-out frames (a good model has its diagonal lowest)
+  and the Chamfer of an input-independent "training-mean" cloud (an FPS of the union of training GT clouds).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import cameras
+from gem3d_jax import geometry as geo
+from gem3d_jax import metrics as metrics_lib
+from gem3d_jax.pretrain import data as data_lib
+from gem3d_jax.pretrain.train import render_fn_for, restore_model, stage_sizes
+
+FRONT_VIEW = 8  # index of the front camera in surround8 episodes
+
+
+def _pick(n_total: int, n: int) -> np.ndarray:
+    if n <= 0 or n >= n_total:
+        return np.arange(n_total)
+    return np.unique(np.linspace(0, n_total - 1, n).round().astype(int))
+
+
+def predict(model, run, rgb, points, valid):
+    """(points_final (B,N,3), point_mask (B,N), gaussians) for a batch of single views."""
+    if run.method == "gem3d":
+        out = model(rgb, points, valid, with_gaussians=True)
+        pts = out["points"][-1]
+        mask = jnp.ones(pts.shape[:2], bool) & out["aux"]["ok"][:, None]
+    else:
+        out = model(rgb, points, valid)
+        pts, mask = out["points"], out["point_mask"]
+    return pts, mask, out["gaussians"]
+
+
+def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, novel_size: int | None = None,
+             batch_size: int = 4, write_images: str | None = None) -> dict:
+    """Metrics of a trained run on its held-out episodes. ``write_images``: a PNG path for renders vs GT."""
+    import envs
+
+    run, model = restore_model(workdir)
+    bounds = run.model.bounds_array()
+    sizes = stage_sizes(run)
+    held = data_lib.load_frames(run.data, max(sizes), bounds, split="heldout")
+    train = data_lib.load_frames(run.data, max(sizes), bounds, split="train")
+    idx = _pick(held.num_frames, frames if frames is not None else run.train.eval_frames)
+    H, W = held.rgb.shape[2:4]
+    hs = novel_size or run.train.eval_height or H
+    rig = cameras.novel_rig(hs, hs, novel_views)
+    render = render_fn_for(run)
+    n_final = sizes[-1]
+
+    @jax.jit
+    def forward(rgb, depth, K, c2w):
+        pts, valid = jax.vmap(geo.backproject)(depth, K, c2w)
+        p, m, g = predict(model, run, rgb, pts, valid)
+        imgs = jax.vmap(lambda gg: render(gg, rig, hs, hs, run.model.loss.background).rgb)(g)
+        return p, m, imgs
+
+    preds, masks, renders, gts = [], [], [], []
+    for s in range(0, len(idx), batch_size):
+        ids = idx[s : s + batch_size]
+        rgb = jnp.asarray(held.rgb[ids, FRONT_VIEW], jnp.float32) / 255.0
+        depth = jnp.asarray(held.depth[ids, FRONT_VIEW], jnp.float32) * 1e-4
+        K = jnp.asarray(held.K[ids, FRONT_VIEW])
+        c2w = jnp.asarray(held.cam2world[ids, FRONT_VIEW])
+        n = len(ids)
+        if n < batch_size:  # pad to one compiled shape
+            pad = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], batch_size - n, 0)])
+            rgb, depth, K, c2w = map(pad, (rgb, depth, K, c2w))
+        p, m, im = forward(rgb, depth, K, c2w)
+        preds.append(np.asarray(p)[:n])
+        masks.append(np.asarray(m)[:n])
+        renders.append(np.asarray(im)[:n])
+    preds, masks, renders = np.concatenate(preds), np.concatenate(masks), np.concatenate(renders)
+
+    # ground truth novel views, re-rendered from the stored state by the envs ray caster
+    for i in idx:
+        env = envs.load(held.tasks[i])
+        obs = env.render_qpos(jnp.asarray(held.qpos[i]), rig, hs, hs) if held.qpos.shape[1] else None
+        gts.append(np.asarray(obs.rgb))
+    gts = np.stack(gts)
+
+    from envs import episodes as ep_lib
+
+    full = []
+    for i in idx:
+        ep = ep_lib.read(held.paths[i])
+        full.append(data_lib.fused_cloud(ep, int(held.slots[i]), bounds))
+    cd_full = np.array([float(geo.chamfer_l2(jnp.asarray(preds[a]), jnp.asarray(full[a]), jnp.asarray(masks[a])))
+                        for a in range(len(idx))])
+    gt_sub = held.gt[idx, :n_final]
+    gt_sub_mask = held.gt_mask[idx, :n_final]
+    cross = np.asarray(_cross_chamfer(jnp.asarray(preds), jnp.asarray(masks), jnp.asarray(gt_sub), jnp.asarray(gt_sub_mask)))
+    # the input-independent baseline: FPS of the union of (a sample of) training GT clouds
+    tr = train.gt[:, :n_final][train.gt_mask[:, :n_final]]
+    rng = np.random.default_rng(0)
+    tr = tr[rng.choice(len(tr), min(len(tr), 16384), replace=False)]
+    mi, mv = geo.farthest_point_sample(jnp.asarray(tr), jnp.ones(len(tr), bool), n_final)
+    mean_cloud = jnp.asarray(tr)[mi]
+    cd_mean = np.array([float(geo.chamfer_l2(mean_cloud, jnp.asarray(full[a]))) for a in range(len(idx))])
+
+    psnr = np.asarray(metrics_lib.psnr(jnp.asarray(renders), jnp.asarray(gts)))  # (F, V)
+    ssim = np.asarray(metrics_lib.ssim(jnp.asarray(renders), jnp.asarray(gts))) if hs >= 11 else np.full_like(psnr, np.nan)
+    diag = np.diag(cross)
+    pairs_ok = float("nan")
+    # fraction of ordered pairs (a, b != a) with CD(pred_a, gt_a) < CD(pred_a, gt_b)
+    if len(idx) > 1:
+        wins = [(cross[a, a] < cross[a, b]) for a in range(len(idx)) for b in range(len(idx)) if b != a]
+        pairs_ok = float(np.mean(wins))
+    res = {
+        "method": run.method, "frames": int(len(idx)), "novel_views": int(novel_views), "novel_size": int(hs),
+        "chamfer_full": float(np.mean(cd_full)), "chamfer_mean_cloud": float(np.mean(cd_mean)),
+        "psnr": float(np.mean(psnr[np.isfinite(psnr)])) if np.isfinite(psnr).any() else float("nan"),
+        "ssim": float(np.nanmean(ssim)),
+        "input_dependence_pairs": pairs_ok,
+        "cross_chamfer_diag": float(np.mean(diag)), "cross_chamfer_offdiag": float(np.mean(cross[~np.eye(len(idx), dtype=bool)])) if len(idx) > 1 else float("nan"),
+    }
+    if write_images:
+        _write_strip(write_images, held, idx, renders, gts)
+    return res
+
+
+@jax.jit
+def _cross_chamfer(preds, masks, gts, gmasks):
+    f = lambda p, m: jax.vmap(lambda g, gm: geo.chamfer_l2(p, g, m, gm))(gts, gmasks)
+    return jax.vmap(f)(preds, masks)
+
+
+def _write_strip(path: str, held, idx, renders, gts, max_frames: int = 4, max_views: int = 6) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    nf = min(max_frames, len(idx))
+    nv = min(max_views, renders.shape[1])
+    fig, axes = plt.subplots(2 * nf, nv + 1, figsize=(1.6 * (nv + 1), 3.2 * nf))
+    axes = np.atleast_2d(axes)
+    for r in range(nf):
+        i = idx[r]
+        axes[2 * r, 0].imshow(held.rgb[i, FRONT_VIEW])
+        axes[2 * r, 0].set_title("input (front)", fontsize=7)
+        axes[2 * r + 1, 0].axis("off")
+        for v in range(nv):
+            axes[2 * r, v + 1].imshow(np.clip(renders[r, v], 0, 1))
+            axes[2 * r + 1, v + 1].imshow(np.clip(gts[r, v], 0, 1))
+            if r == 0:
+                axes[0, v + 1].set_title(f"novel {v}: ours", fontsize=7)
+                axes[1, v + 1].set_title("ground truth", fontsize=7)
+    for a in axes.ravel():
+        a.set_xticks([])
+        a.set_yticks([])
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
