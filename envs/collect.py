@@ -49,21 +49,26 @@ def _aot(fn, *args):
     return exe, time.perf_counter() - t
 
 
-def _render_frames(env, qpos: np.ndarray, rig: cameras.Rig, height: int, width: int, chunk: int, cache: dict):
-    """Render (F, nq) qpos through the rig in chunks of ``chunk`` frames. Returns rgb u8, depth m, seg."""
+def _render_frames(env, qpos: np.ndarray, rgba: np.ndarray, rig: cameras.Rig, height: int, width: int, chunk: int,
+                   cache: dict):
+    """Render (F, nq) qpos with (F, ngeom, 4) colours through the rig in chunks of ``chunk`` frames.
+    Returns rgb uint8, depth metres, seg."""
     F = qpos.shape[0]
     fn = rollout.compiled(env, "render_qpos", height=height, width=width)
     if "render" not in cache:
         q0 = jnp.zeros((chunk, qpos.shape[1]), jnp.float32)
-        cache["render"], cache["render_compile_s"] = _aot(fn, q0, rig)
+        c0 = jnp.zeros((chunk,) + rgba.shape[1:], jnp.float32)
+        cache["render"], cache["render_compile_s"] = _aot(fn, q0, c0, rig)
     exe = cache["render"]
     rgbs, depths, segs = [], [], []
     for s in range(0, F, chunk):
         q = qpos[s : s + chunk]
+        c = rgba[s : s + chunk]
         n = q.shape[0]
         if n < chunk:
             q = np.concatenate([q, np.repeat(q[-1:], chunk - n, 0)], 0)
-        obs = exe(jnp.asarray(q, jnp.float32), rig)
+            c = np.concatenate([c, np.repeat(c[-1:], chunk - n, 0)], 0)
+        obs = exe(jnp.asarray(q, jnp.float32), jnp.asarray(c, jnp.float32), rig)
         rgbs.append(np.asarray(obs.rgb)[:n])
         depths.append(np.asarray(obs.depth)[:n])
         segs.append(np.asarray(obs.seg)[:n])
@@ -171,6 +176,7 @@ def collect(
             "tcp_pos": np.asarray(tp), "tcp_quat": np.asarray(tq),
             "finger_pos": np.asarray(s0.data.qpos[:, env.finger_qpos]),
         }
+        rgba_b = np.asarray(jax.vmap(env.geom_rgba)(s0), np.float32)
         batch_eps = []
         for b, i in enumerate(idx):
             stats.attempted += 1
@@ -188,11 +194,13 @@ def collect(
                 seed=seed,
             )
             arr["image_frames"] = episodes.image_frames(arr["qpos"].shape[0], arr["keyframes"])
+            arr["geom_rgba"] = rgba_b[b]
             batch_eps.append((i, arr))
         t = time.perf_counter()
         if batch_eps:
             all_q = np.concatenate([a["qpos"][a["image_frames"]] for _, a in batch_eps])
-            rgb, depth, seg = _render_frames(env, all_q, rig, height, width, render_chunk, cache)
+            all_c = np.concatenate([np.repeat(a["geom_rgba"][None], len(a["image_frames"]), 0) for _, a in batch_eps])
+            rgb, depth, seg = _render_frames(env, all_q, all_c, rig, height, width, render_chunk, cache)
             off = 0
             for i, arr in batch_eps:
                 m = len(arr["image_frames"])

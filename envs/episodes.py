@@ -21,6 +21,7 @@ frame plus every valid control frame, at ``control_dt``), M = frames with images
 | depth | (M, V, H, W) uint16 | metric z-depth in units of ``DEPTH_SCALE`` (0.1 mm), 0 = no hit |
 | seg | (M, V, H, W) int16 | geom id, -1 = background (optional) |
 | K, cam2world | (V, 3, 3), (V, 4, 4) float32 | the rig (OpenCV convention, envs/cameras.py) |
+| geom_rgba | (ngeom, 4) float32 | the episode's colours (variations), to re-render any rig from qpos |
 | camera_names | (V,) str | |
 | success | () bool | the task's success check at the end (failed expert episodes are not saved) |
 """

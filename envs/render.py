@@ -385,6 +385,7 @@ class RayCaster:
         *,
         light_xpos: jax.Array | None = None,
         light_xdir: jax.Array | None = None,
+        geom_rgba: jax.Array | None = None,
     ) -> Obs:
         """Renders the V views of ``rig`` of one scene.
 
@@ -392,7 +393,9 @@ class RayCaster:
         (as in mjx.Data / MjData). light_xpos, light_xdir: optional (nlight, 3) world light poses
         (mjx.Data.light_xpos / light_xdir) for lights that move; by default the model's lights at qpos0.
         Returns Obs(rgb (V,H,W,3), depth (V,H,W), seg (V,H,W)). jit / vmap freely; the rig's values are
-        validated only when they are concrete (shapes and the resolution always).
+        validated only when they are concrete (shapes and the resolution always).validated only when they are concrete (shapes and the resolution always).
+        geom_rgba: optional (ngeom, 4) per-scene colours (e.g. a task's colour variations) replacing the
+        model's; alpha is ignored (visibility is fixed when the caster is built).
         """
         self.check_inputs(geom_xpos, geom_xmat, rig, height, width)
         if (light_xpos is None) != (light_xdir is None):
@@ -402,10 +405,14 @@ class RayCaster:
         for nm, a in (("light_xpos", light_xpos), ("light_xdir", light_xdir)):
             if tuple(a.shape) != (self.model_nlight, 3):
                 raise ValueError(f"{nm} must have shape ({self.model_nlight}, 3), got {tuple(a.shape)}")
-        return self._jit(geom_xpos, geom_xmat, rig.K, rig.cam2world, light_xpos, light_xdir, height=height, width=width)
+        if geom_rgba is not None and tuple(geom_rgba.shape) != (self.ngeom_all, 4):
+            raise ValueError(f"geom_rgba must have shape ({self.ngeom_all}, 4), got {tuple(geom_rgba.shape)}")
+        return self._jit(geom_xpos, geom_xmat, rig.K, rig.cam2world, light_xpos, light_xdir, geom_rgba,
+                         height=height, width=width)
 
     # ------------------------------------------------------------------------------------------------
-    def _render_impl(self, geom_xpos, geom_xmat, K, c2w, light_xpos, light_xdir, *, height: int, width: int) -> Obs:
+    def _render_impl(self, geom_xpos, geom_xmat, K, c2w, light_xpos, light_xdir, geom_rgba=None, *, height: int,
+                     width: int) -> Obs:
         f32, i32 = jnp.float32, jnp.int32
         H, W = height, width
         V = K.shape[0]
@@ -571,7 +578,11 @@ class RayCaster:
         Mw = jnp.einsum("pij,pjk,plk->pil", Rp, jnp.asarray(self._prim_M, f32), Rp)
         n0w = jnp.einsum("pij,pj->pi", Rp, jnp.asarray(self._prim_n0, f32))
         Msym = jnp.stack([Mw[:, 0, 0], Mw[:, 0, 1], Mw[:, 0, 2], Mw[:, 1, 1], Mw[:, 1, 2], Mw[:, 2, 2]], -1)
-        table = jnp.concatenate([cp, Msym, Rp[:, :, 2], n0w, jnp.asarray(self._prim_static)], axis=1)  # (P, 23)
+        static = jnp.asarray(self._prim_static)
+        if geom_rgba is not None:  # per-scene colours: columns 1:4 of the static table are the primitives' rgb
+            rgb = jnp.asarray(geom_rgba, f32)[jnp.asarray(self.geom_ids[self._prim_slot]), :3]
+            static = jnp.concatenate([static[:, :1], rgb, static[:, 4:]], axis=1)
+        table = jnp.concatenate([cp, Msym, Rp[:, :, 2], n0w, static], axis=1)  # (P, 23)
 
         # The key is materialised once (see _materialize), then decoded and shaded view by view in a
         # lax.map (smaller temporaries: faster on CPU than shading all views at once; the map's outputs are

@@ -90,7 +90,7 @@ def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
     fn_name: 'reset' (keys (B,), variations (B,)) | 'execute' (states, keyframes) | 'expert_keyframes' (states)
              | 'expert' (keys, variations) -> (s0, s1, dense, kfs): an ``ExpertRunner`` (not one jitted program)
              | 'success' (states) | 'render' (states, rig; static height/width) | 'render_rigs' (states, rigs (B,...))
-             | 'proprio' (states, keyframe index) | 'render_qpos' (qpos (B,nq), rig).
+             | 'proprio' (states, keyframe index) | 'render_qpos' (qpos (B,nq), geom_rgba (B,ngeom,4), rig).
     """
     k = (id(env), fn_name, tuple(sorted(static.items())))
     if k in _CACHE:
@@ -117,7 +117,7 @@ def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
         f = jax.vmap(env.proprio, in_axes=(0, None))
     elif fn_name == "render_qpos":
         h, w = static["height"], static["width"]
-        f = jax.vmap(lambda q, rig: env.render_qpos(q, rig, h, w), in_axes=(0, None))
+        f = jax.vmap(lambda q, rgba, rig: env.render_qpos(q, rig, h, w, rgba), in_axes=(0, 0, None))
     else:
         raise KeyError(f"unknown rollout function {fn_name!r}")
     jf = jax.jit(f)

@@ -400,18 +400,24 @@ class TabletopEnv:
             self._renderer = RayCaster(self.mj_model)
         return self._renderer
 
+    def geom_rgba(self, state: State) -> jax.Array:
+        """(ngeom, 4) colours of this scene (tasks with colour variations override it; default: the model's)."""
+        return jnp.asarray(self.mj_model.geom_rgba, jnp.float32)
+
     def render(self, state: State, rig, height: int, width: int):
         """Obs(rgb (V,H,W,3), depth (V,H,W), seg (V,H,W)) of this scene through ``rig`` (envs.cameras.Rig)."""
-        return self.renderer.render(state.data.geom_xpos, state.data.geom_xmat, rig, height, width)
+        return self.renderer.render(state.data.geom_xpos, state.data.geom_xmat, rig, height, width,
+                                    geom_rgba=self.geom_rgba(state))
 
     def kinematics(self, qpos: jax.Array) -> Any:
         """Data with geom poses for a stored qpos (to re-render any frame of a recorded episode)."""
         data = mjx.make_data(self.mjx_model).replace(qpos=qpos)
         return mjx.kinematics(self.mjx_model, data)
 
-    def render_qpos(self, qpos: jax.Array, rig, height: int, width: int):
+    def render_qpos(self, qpos: jax.Array, rig, height: int, width: int, geom_rgba: jax.Array | None = None):
+        """Render a stored state (qpos (nq,)); ``geom_rgba`` (ngeom, 4): the episode's colours (episodes store them)."""
         d = self.kinematics(qpos)
-        return self.renderer.render(d.geom_xpos, d.geom_xmat, rig, height, width)
+        return self.renderer.render(d.geom_xpos, d.geom_xmat, rig, height, width, geom_rgba=geom_rgba)
 
     # ---------------------------------------------------------------- batching helpers
     def batched(self, fn: Callable, *static) -> Callable:

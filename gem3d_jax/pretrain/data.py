@@ -140,6 +140,7 @@ class FrameTable:
     tasks: list
     slots: np.ndarray
     qpos: np.ndarray  # (F, nq) state of each frame (re-render novel views at evaluation)
+    rgba: np.ndarray  # (F, ngeom, 4) the episode's colours (variations) for those re-renders
 
     @property
     def num_frames(self) -> int:
@@ -154,7 +155,7 @@ def load_frames(cfg: PretrainDataConfig, gt_size: int, bounds: np.ndarray, *, sp
     """Read the episodes of ``cfg.tasks`` under ``cfg.root`` (surround8), split train/heldout, prepare GT."""
     if split not in ("train", "heldout"):
         raise ValueError(f"split must be 'train' or 'heldout', got {split!r}")
-    rows = {k: [] for k in ("rgb", "depth", "K", "cam2world", "gt", "gt_mask", "qpos")}
+    rows = {k: [] for k in ("rgb", "depth", "K", "cam2world", "gt", "gt_mask", "qpos", "rgba")}
     paths, tasks, slots = [], [], []
     shapes = set()
     for task in cfg.tasks:
@@ -182,6 +183,8 @@ def load_frames(cfg: PretrainDataConfig, gt_size: int, bounds: np.ndarray, *, sp
             rows["gt"].append(gt)
             rows["gt_mask"].append(gm)
             rows["qpos"].append(np.asarray(ep["qpos"], np.float32)[ep.image_frames])
+            rgba = ep.arrays.get("geom_rgba")
+            rows["rgba"].append(np.repeat(np.asarray(rgba if rgba is not None else np.zeros((0, 4)), np.float32)[None], M, 0))
             paths += [p] * M
             tasks += [task] * M
             slots.append(np.arange(M))
@@ -191,10 +194,13 @@ def load_frames(cfg: PretrainDataConfig, gt_size: int, bounds: np.ndarray, *, sp
         raise FileNotFoundError(f"no {split} episodes under {cfg.root} for tasks {cfg.tasks}")
     nq = {r.shape[1] for r in rows["qpos"]}
     qpos = np.concatenate(rows["qpos"]) if len(nq) == 1 else np.zeros((len(paths), 0), np.float32)
+    ng = {r.shape[1] for r in rows["rgba"]}
+    rgba = np.concatenate(rows["rgba"]) if len(ng) == 1 else np.zeros((len(paths), 0, 4), np.float32)
     return FrameTable(
         rgb=np.concatenate(rows["rgb"]), depth=np.concatenate(rows["depth"]), K=np.concatenate(rows["K"]),
         cam2world=np.concatenate(rows["cam2world"]), gt=np.concatenate(rows["gt"]),
         gt_mask=np.concatenate(rows["gt_mask"]), paths=paths, tasks=tasks, slots=np.concatenate(slots), qpos=qpos,
+        rgba=rgba,
     )
 
 

@@ -91,7 +91,8 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
     # ground truth novel views, re-rendered from the stored state by the envs ray caster
     for i in idx:
         env = envs.load(held.tasks[i])
-        obs = env.render_qpos(jnp.asarray(held.qpos[i]), rig, hs, hs) if held.qpos.shape[1] else None
+        rgba = jnp.asarray(held.rgba[i]) if held.rgba.shape[1] else None
+        obs = env.render_qpos(jnp.asarray(held.qpos[i]), rig, hs, hs, rgba)
         gts.append(np.asarray(obs.rgb))
     gts = np.stack(gts)
 

@@ -1,0 +1,79 @@
+"""The closed-loop evaluator, through the oracle and random agents and the tiny policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import envs
+from envs import cameras, workspace
+from gem3d_jax import evaluation
+from gem3d_jax.policy.agent import Agent, OracleAgent, RandomAgent
+
+from conftest import POLICY_TASK
+
+B = 4  # the tiny preset's evaluation batch: shares compiled physics with the session fixture
+
+
+def test_wilson_interval():
+    lo, hi = evaluation.wilson_interval(0, 10)
+    assert lo == 0.0 and 0.25 < hi < 0.35
+    lo, hi = evaluation.wilson_interval(50, 100)
+    assert abs(lo - 0.404) < 2e-3 and abs(hi - 0.596) < 2e-3
+
+
+def test_episode_rigs_are_seeded_shifts():
+    rigs, az = evaluation.episode_rigs("large", 6, 16, 16, seed=3)
+    rigs2, az2 = evaluation.episode_rigs("large", 6, 16, 16, seed=3)
+    assert np.array_equal(az, az2) and np.all((np.abs(az) >= 60) & (np.abs(az) <= 90))
+    c2w = np.asarray(rigs.cam2world)[:, 0]
+    for a, T in zip(az, c2w):
+        assert np.allclose(T, cameras.shifted_front_pose(float(a)), atol=1e-5)
+        # the workspace centre projects inside the image
+        p = np.linalg.inv(T) @ np.r_[workspace.WORKSPACE_CENTRE, 1.0]
+        K = np.asarray(rigs.K)[0, 0]
+        uv = (K @ p[:3])[:2] / p[2]
+        assert p[2] > 0 and np.all((uv >= 0) & (uv <= 16))
+
+
+@pytest.mark.parametrize("D", [32, 48, 100])
+def test_oracle_keeps_expert_success(tiny, D):
+    """The discrete action space (voxel centres at every preset's D, 5-degree bins) can solve the task."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs import rollout
+
+    env = envs.load(POLICY_TASK)
+    n, seed = 8, 5
+    r = evaluation.run_episodes(env, OracleAgent(env, workspace.bounds_array(), D), task=POLICY_TASK,
+                                instruction_of=env.instruction, num_episodes=n, height=32, width=32,
+                                max_keyframes=env.num_expert_keyframes, batch_size=B, seed=seed)
+    expert = []
+    for s in range(0, n, B):  # the same episodes (keys, variations) with the continuous expert
+        ids = jnp.arange(s, s + B)
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(ids)
+        _, s1, _, _ = rollout.compiled(env, "expert")(keys, (ids % env.num_variations).astype(jnp.int32))
+        expert.append(np.asarray(rollout.compiled(env, "success")(s1)))
+    expert_rate = float(np.concatenate(expert).mean())
+    assert expert_rate >= 0.75
+    assert r.rate >= 0.9 * expert_rate, (D, r.rate, expert_rate)
+
+
+def test_random_agent_fails(tiny):
+    env = envs.load(POLICY_TASK)
+    r = evaluation.run_episodes(env, RandomAgent(workspace.bounds_array(), 32, seed=0), task=POLICY_TASK,
+                                instruction_of=env.instruction, num_episodes=8, height=32, width=32,
+                                max_keyframes=6, batch_size=B, seed=9)
+    assert r.rate <= 0.125
+
+
+def test_policy_evaluation_is_deterministic(tiny):
+    env = envs.load(POLICY_TASK)
+    agent = Agent.load(tiny["policy"])
+    kw = dict(task=POLICY_TASK, instruction_of=env.instruction, num_episodes=B, shift="moderate", height=32, width=32,
+              max_keyframes=3, batch_size=B, seed=11)
+    a = evaluation.run_episodes(env, agent, **kw)
+    b = evaluation.run_episodes(env, agent, **kw)
+    assert np.array_equal(a.actions, b.actions) and np.array_equal(a.successes, b.successes)
+    assert np.array_equal(a.azimuths, b.azimuths) and np.all(np.abs(a.azimuths) <= 30)
