@@ -163,3 +163,118 @@ def count_params(module: nnx.Module, filt=nnx.Param) -> int:
     """Number of scalar parameters of ``module`` selected by the NNX filter ``filt``."""
     state = nnx.state(module, filt)
     return int(sum(math.prod(x.shape) for x in jax.tree.leaves(state)))
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Non-overlapping 3D convolutions (kernel = stride = p) as reshape + matmul.
+#
+# A "patchify" conv (k = s = p, VALID) and its transpose (ConvTranspose k = s = p) touch every voxel exactly once,
+# so they are exactly a space-to-depth reshape followed by one dense layer (and a dense layer followed by
+# depth-to-space). XLA:CPU lowers strided 3D (transposed) convolutions and their gradients very slowly (measured on
+# a 2-core CPU: ~1-2 s for a 32^3 x 16-channel batch of 2, vs milliseconds as a matmul); on GPU both forms go to
+# cuBLAS / cuDNN at similar speed. The kernels keep nnx.Conv's layout (p, p, p, C_in, C_out), so weights converted
+# from a PyTorch Conv3d / ConvTranspose3d load unchanged (ConvTranspose3d: permute to (p, p, p, C_in, C_out)).
+
+
+def space_to_depth3d(x: jax.Array, p: int) -> jax.Array:
+    """(B, X, Y, Z, C) -> (B, X/p, Y/p, Z/p, p*p*p*C), the p^3 block flattened in (i, j, k, c) order."""
+    b, X, Y, Z, c = x.shape
+    if X % p or Y % p or Z % p:
+        raise ValueError(f"volume {(X, Y, Z)} is not divisible by the patch size {p}")
+    x = x.reshape(b, X // p, p, Y // p, p, Z // p, p, c)
+    x = x.transpose(0, 1, 3, 5, 2, 4, 6, 7)
+    return x.reshape(b, X // p, Y // p, Z // p, p * p * p * c)
+
+
+def depth_to_space3d(x: jax.Array, p: int) -> jax.Array:
+    """Inverse of ``space_to_depth3d``: (B, G, G, G, p^3 C) -> (B, pG, pG, pG, C)."""
+    b, X, Y, Z, pc = x.shape
+    c = pc // (p * p * p)
+    x = x.reshape(b, X, Y, Z, p, p, p, c).transpose(0, 1, 4, 2, 5, 3, 6, 7)
+    return x.reshape(b, X * p, Y * p, Z * p, c)
+
+
+class PatchConv3D(nnx.Module):
+    """Conv3D with kernel = stride = p, VALID padding (PerAct's patchify), computed as space-to-depth + matmul.
+    (B, D, D, D, C_in) -> (B, D/p, D/p, D/p, C_out). Same function as ``nnx.Conv(C_in, C_out, (p,)*3, strides=p,
+    padding='VALID')`` with the same kernel layout."""
+
+    def __init__(self, in_features: int, out_features: int, p: int, *, dtype=jnp.float32, kernel_init=None,
+                 rngs: nnx.Rngs):
+        init = kernel_init or nnx.initializers.lecun_normal()
+        self.p, self.dtype = int(p), dtype
+        self.kernel = nnx.Param(init(rngs.params(), (p, p, p, in_features, out_features)))
+        self.bias = nnx.Param(jnp.zeros((out_features,)))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        p = self.p
+        w = self.kernel[...].reshape(-1, self.kernel.shape[-1]).astype(self.dtype)
+        return space_to_depth3d(x.astype(self.dtype), p) @ w + self.bias[...].astype(self.dtype)
+
+
+class PatchConvTranspose3D(nnx.Module):
+    """ConvTranspose3D with kernel = stride = p, VALID: every input voxel writes its own p^3 block, i.e. a matmul
+    followed by depth-to-space. (B, G, G, G, C_in) -> (B, pG, pG, pG, C_out). Kernel layout (p, p, p, C_in, C_out)
+    as ``nnx.ConvTranspose``; the test checks it against ``nnx.ConvTranspose(..., strides=p, padding='VALID')``."""
+
+    def __init__(self, in_features: int, out_features: int, p: int, *, dtype=jnp.float32, kernel_init=None,
+                 rngs: nnx.Rngs):
+        init = kernel_init or nnx.initializers.lecun_normal()
+        self.p, self.dtype = int(p), dtype
+        self.kernel = nnx.Param(init(rngs.params(), (p, p, p, in_features, out_features)))
+        self.bias = nnx.Param(jnp.zeros((out_features,)))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        p = self.p
+        # nnx.ConvTranspose (lax.conv_transpose without transpose_kernel) writes input voxel g's block with the
+        # kernel flipped in space: y[p g + i] = x[g] W[p-1-i].
+        k = self.kernel[...][::-1, ::-1, ::-1]
+        cin, cout = k.shape[3], k.shape[4]
+        w = k.transpose(3, 0, 1, 2, 4).reshape(cin, p * p * p * cout).astype(self.dtype)
+        y = x.astype(self.dtype) @ w  # (B, G, G, G, p^3 C_out), blocks in (i, j, k, c) order
+        return depth_to_space3d(y, p) + self.bias[...].astype(self.dtype)
+
+
+def conv3d_same(x: jax.Array, w: jax.Array, impl: str = "auto") -> jax.Array:
+    """Stride-1 'SAME' 3D convolution, x (B, X, Y, Z, C_in), w (k, k, k, C_in, C_out) (nnx.Conv's layout).
+
+    impl: 'lax' (``lax.conv_general_dilated``: cuDNN on GPU), 'shift' (a sum of k^3 shifted matmuls: the same
+    function, 1.5-3x faster than XLA:CPU's conv for the few-channel volumes of our small presets, measured), or
+    'auto' = 'shift' on CPU and 'lax' elsewhere.
+    """
+    if impl == "auto":
+        impl = "shift" if jax.default_backend() == "cpu" else "lax"
+    if impl == "lax":
+        return jax.lax.conv_general_dilated(
+            x, w.astype(x.dtype), (1, 1, 1), "SAME", dimension_numbers=("NDHWC", "DHWIO", "NDHWC")
+        )
+    if impl != "shift":
+        raise ValueError(f"conv3d impl must be 'auto', 'lax' or 'shift', got {impl!r}")
+    k = w.shape[0]
+    lo, hi = (k - 1) // 2, k // 2  # XLA's SAME padding
+    X, Y, Z = x.shape[1:4]
+    xp = jnp.pad(x, ((0, 0), (lo, hi), (lo, hi), (lo, hi), (0, 0)))
+    w = w.astype(x.dtype)
+    out = None
+    for i in range(k):
+        for j in range(k):
+            for l in range(k):
+                term = xp[:, i : i + X, j : j + Y, l : l + Z] @ w[i, j, l]
+                out = term if out is None else out + term
+    return out
+
+
+class Conv3D(nnx.Module):
+    """Stride-1 'SAME' 3D convolution with ``conv3d_same``'s backend choice; parameters as ``nnx.Conv``
+    (kernel (k,k,k,C_in,C_out), optional bias)."""
+
+    def __init__(self, in_features: int, out_features: int, kernel: int = 3, *, use_bias: bool = True,
+                 dtype=jnp.float32, kernel_init=None, impl: str = "auto", rngs: nnx.Rngs):
+        init = kernel_init or nnx.initializers.lecun_normal()
+        self.impl, self.dtype = impl, dtype
+        self.kernel = nnx.Param(init(rngs.params(), (kernel,) * 3 + (in_features, out_features)))
+        self.bias = nnx.Param(jnp.zeros((out_features,))) if use_bias else None
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = conv3d_same(x.astype(self.dtype), self.kernel[...], self.impl)
+        return y if self.bias is None else y + self.bias[...].astype(y.dtype)

@@ -17,7 +17,7 @@ from typing import Sequence
 import jax
 from flax import nnx
 
-from gem3d_jax.nn.layers import activation, group_norm
+from gem3d_jax.nn.layers import Conv3D, activation, group_norm
 
 __all__ = ["ConvBlock3D", "UNet3D"]
 
@@ -30,8 +30,11 @@ class ConvBlock3D(nnx.Module):
         self, cin: int, cout: int, *, kernel: int = 3, stride: int = 1, groups: int = 4, act: str = "lrelu",
         rngs: nnx.Rngs,
     ):
-        self.conv = nnx.Conv(cin, cout, (kernel,) * 3, strides=(stride,) * 3, padding="SAME", use_bias=False,
-                             rngs=rngs)
+        if stride == 1:  # layers.Conv3D: the same conv, computed as shifted matmuls on CPU (faster there)
+            self.conv = Conv3D(cin, cout, kernel, use_bias=False, rngs=rngs)
+        else:
+            self.conv = nnx.Conv(cin, cout, (kernel,) * 3, strides=(stride,) * 3, padding="SAME", use_bias=False,
+                                 rngs=rngs)
         self.norm = group_norm(cout, groups, rngs=rngs)
         self.act_name = act
 

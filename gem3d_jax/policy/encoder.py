@@ -24,6 +24,7 @@ import numpy as np
 from flax import nnx
 
 from gem3d_jax import geometry as geo
+from gem3d_jax.nn.layers import PatchConv3D
 from gem3d_jax.policy.perceiver import fan_in_uniform
 
 __all__ = ["LRELU_SLOPE", "lrelu", "voxelize_batch", "VoxelEncoder", "ExtractorEncoder", "ObservationEncoder",
@@ -64,8 +65,8 @@ class VoxelEncoder(nnx.Module):
         self.bounds = tuple(float(v) for v in np.asarray(bounds, np.float32).reshape(-1))  # static, (2, 3) flat
         self.pre = nnx.Conv(in_channels, voxel_dim, (1, 1, 1), dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         # paper: "patchify", PerAct Conv3D k=5 s=5; we use k=s=p with VALID padding (D must be divisible by p).
-        self.patchify = nnx.Conv(voxel_dim, voxel_dim, (patch,) * 3, strides=(patch,) * 3, padding="VALID",
-                                 dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        # (a k = s = p conv computed as space-to-depth + matmul: the same function, fast on XLA:CPU too)
+        self.patchify = PatchConv3D(voxel_dim, voxel_dim, patch, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
 
     def __call__(self, rgb: jax.Array, points: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
         vol = voxelize_batch(rgb, points, valid, np.asarray(self.bounds, np.float32).reshape(2, 3), self.D)

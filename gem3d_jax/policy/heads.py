@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from gem3d_jax.policy.encoder import lrelu
+from gem3d_jax.nn.layers import Conv3D, PatchConvTranspose3D
 from gem3d_jax.policy.perceiver import fan_in_uniform
 
 __all__ = ["spatial_softmax_3d", "global_max_pool", "pooled_features", "TranslationHead", "ActionMLP", "L2_DIM"]
@@ -70,11 +71,12 @@ class TranslationHead(nnx.Module):
             self.up_a = nnx.Conv(token_dim, final_dim, k, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
             self.up_b = nnx.Conv(final_dim, final_dim, k, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         else:
-            self.up_t = nnx.ConvTranspose(token_dim, final_dim, k, strides=k, padding="VALID", dtype=dtype,
-                                          kernel_init=fan_in_uniform, rngs=rngs)
-        self.final = nnx.Conv(voxel_dim + final_dim, voxel_dim, (3, 3, 3), dtype=dtype, kernel_init=fan_in_uniform,
-                              rngs=rngs)
-        self.trans = nnx.Conv(voxel_dim, 1, (3, 3, 3), dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+            # ConvTranspose k = s = p as matmul + depth-to-space (same function; fast on XLA:CPU too)
+            self.up_t = PatchConvTranspose3D(token_dim, final_dim, patch, dtype=dtype, kernel_init=fan_in_uniform,
+                                             rngs=rngs)
+        # full-resolution convs: layers.Conv3D (lax conv on GPU, shifted matmuls on CPU: the same function)
+        self.final = Conv3D(voxel_dim + final_dim, voxel_dim, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        self.trans = Conv3D(voxel_dim, 1, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
 
     def __call__(self, x_grid: jax.Array, d0: jax.Array) -> tuple[jax.Array, jax.Array]:
         b, g = x_grid.shape[0], x_grid.shape[1]
