@@ -47,7 +47,9 @@ class SplatConfig:
 @dataclass(frozen=True)
 class PretrainTrainConfig:
     steps: int = 2000
-    batch_size: int = 1  # paper: 1
+    batch_size: int = 1  # per device (paper: 1); the global batch is batch_size x devices
+    devices: int = 0  # data-parallel devices; 0 = all visible
+    fast_compile: bool = True  # on CPU only: XLA backend optimisation level 0 (compiles ~5x faster)
     lr: float = 1e-4  # paper: AdamW 1e-4
     weight_decay: float = 1e-4  # paper: not given (optax's AdamW default)
     repeats: tuple[int, ...] = (4, 3, 2, 1)  # paper: k consecutive steps per scene
@@ -85,7 +87,9 @@ class EvalConfig:
 @dataclass(frozen=True)
 class PolicyTrainConfig:
     steps: int = 3000
-    batch_size: int = 1  # paper: 1
+    batch_size: int = 1  # per device (paper: 1); the global batch is batch_size x devices
+    devices: int = 0  # data-parallel devices; 0 = all visible
+    fast_compile: bool = True  # on CPU only: XLA backend optimisation level 0 (compiles ~5x faster)
     seed: int = 0
     log_every: int = 10
     save_fractions: tuple[float, ...] = (0.8, 1.0)  # paper: evaluate the 80% and the final checkpoints
@@ -109,9 +113,10 @@ class PolicyRun:
 
 
 def _tiny_gem3d(D: int) -> GEM3DConfig:
+    # Every full-resolution (D^3) layer dominates a CPU step, so tiny keeps few channels there.
     return GEM3DConfig(
         extractor=Extractor3DConfig(
-            D=D, fps_sample_num=512, min_points=8, unet_channels=(8, 16, 32), feat_dim=32,
+            D=D, fps_sample_num=512, min_points=8, unet_channels=(4, 8, 16), feat_dim=16,
             encoder2d=Encoder2DConfig(out_dim=8, cnn_width=8),
         ),
         recon=ReconstructorConfig(
@@ -161,12 +166,14 @@ def pretrain_preset(name: str) -> PretrainRun:
 
 def policy_preset(name: str) -> PolicyRun:
     if name == "tiny":
-        pol = PolicyConfig.tiny(D=TINY_D, patch=4, total_steps=300, voxel_dim=16, final_dim=16, teacher_dim=32)
+        # lr 1e-3 (paper: 1e-4): the smoke preset must fit its few demonstrations in 300 CPU steps.
+        pol = PolicyConfig.tiny(D=TINY_D, patch=4, total_steps=300, voxel_dim=8, final_dim=8, teacher_dim=16,
+                                upsample="transpose", lr=1e-3)
         return PolicyRun(
             preset="tiny", workdir="runs/policy_tiny", policy=pol,
             data=PolicyDataConfig(root="runs/data_tiny/front", max_episodes=6),
             collect=CollectConfig(episodes=6, height=32, width=32, batch_size=6),
-            train=PolicyTrainConfig(steps=300, batch_size=4, log_every=20),
+            train=PolicyTrainConfig(steps=300, batch_size=2, log_every=20),
             eval=EvalConfig(episodes=4, max_keyframes=10, shifts=("none",), batch_size=4),
         )
     if name == "default":

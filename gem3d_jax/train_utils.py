@@ -114,3 +114,15 @@ def lambda_schedule(step: jax.Array | int, total_steps: int, values: Sequence[fl
     vals = jnp.asarray(values, jnp.float32)
     i = jnp.clip((jnp.asarray(step) * len(values)) // max(total_steps, 1), 0, len(values) - 1)
     return vals[i]
+
+
+# XLA:CPU spends most of a small train step's compile time in LLVM's optimisation passes; at level 0 (and without
+# the fusion emitters) our tiny steps compile ~5x faster for a small run-time cost (measured, README "Benchmarks").
+CPU_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+
+
+def compiler_options(train_cfg) -> dict | None:
+    """XLA options for the train step: the fast-compile set on CPU when ``train_cfg.fast_compile`` is on."""
+    if getattr(train_cfg, "fast_compile", False) and jax.default_backend() == "cpu":
+        return dict(CPU_FAST_COMPILE)
+    return None

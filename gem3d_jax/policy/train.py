@@ -21,7 +21,7 @@ from flax import nnx
 
 from gem3d_jax import checkpoint as ckpt_lib
 from gem3d_jax import config as config_lib
-from gem3d_jax import state_io, train_utils
+from gem3d_jax import parallel, state_io, train_utils
 from gem3d_jax.policy import data as data_lib
 from gem3d_jax.policy import train_step as ts_lib
 from gem3d_jax.policy.language import Tokenizer
@@ -103,7 +103,7 @@ def train(run, *, progress: bool = True, stop_after: int | None = None) -> dict:
     teacher_dir = resolve_teacher(run, progress) if needs_teacher else ""
     if needs_teacher and not run.teacher:
         run = dataclasses.replace(run, teacher=teacher_dir)
-    ckpt_lib.check_config(workdir, run, ignore=("workdir",))
+    ckpt_lib.check_config(workdir, run, ignore=("workdir", "train.devices"))
     ensure_data(run, progress)
     ckpt_lib.write_json_atomic(os.path.join(workdir, "config.json"), config_lib.to_dict(run))
     ckpt_lib.write_json_atomic(os.path.join(workdir, "tokenizer.json"), tok.to_dict())
@@ -118,7 +118,8 @@ def train(run, *, progress: bool = True, stop_after: int | None = None) -> dict:
             teacher = nnx.split(extractor)
     model = build_policy(run, extractor)
     graphdef, state = ts_lib.init_train_state(model, cfg)
-    step_fn = ts_lib.make_train_step(graphdef, cfg, teacher)
+    mesh = parallel.make_mesh(run.train.devices or None)
+    step_fn = parallel.shard_policy_step(ts_lib.make_train_step(graphdef, cfg, teacher), mesh)
 
     table = data_lib.load_transitions(run.data, tok)
     dev = table.device_arrays()
@@ -129,11 +130,13 @@ def train(run, *, progress: bool = True, stop_after: int | None = None) -> dict:
     ckptr = ckpt_lib.Checkpointer(workdir, keep_steps=keep)
     start = 0
     if ckptr.latest_step() is not None:
-        state = state_io.restore_tree(ckptr, state)
+        state = parallel.restore_on_mesh(ckptr, state, mesh)
         start = int(state.step)
-    T, B = run.train.steps, run.train.batch_size
-    base_key = jax.random.key(run.train.seed)
-    data_key = jax.random.fold_in(base_key, 7)
+    else:
+        state = parallel.put_replicated(state, mesh)
+    T, B = run.train.steps, parallel.global_batch_size(run.train.batch_size, mesh)
+    base_key = parallel.put_replicated(jax.random.key(run.train.seed), mesh)
+    data_key = jax.random.fold_in(jax.random.key(run.train.seed), 7)
     log = train_utils.MetricsLog(os.path.join(workdir, "metrics.jsonl"), resume_step=start if start else None)
     bar = progress_bar(total=T, initial=start, desc=f"policy {cfg.distill}", unit="step", disable=not progress)
     first = last = None
@@ -143,7 +146,7 @@ def train(run, *, progress: bool = True, stop_after: int | None = None) -> dict:
     try:
         for step in range(start, T):
             ids = data_lib.sample_ids(data_key, step, N, B)
-            batch = batch_fn(ids)
+            batch = parallel.put_batch(batch_fn(ids), mesh)
             if step == start:
                 ts_lib.validate_batch(jax.device_get(batch), cfg)
             state, metrics = step_fn(state, batch, base_key)

@@ -248,11 +248,12 @@ def frame_schedule(num_frames: int, steps: int, batch_size: int, repeats=(4, 3, 
     return out
 
 
-def make_batch(table: dict, frame_ids: jax.Array, input_view: jax.Array, sup_views: jax.Array) -> dict:
+def make_batch(table: dict, frame_ids: jax.Array, input_view: jax.Array, sup_views: jax.Array, bounds) -> dict:
     """Assemble a pretraining batch on the device (jit me).
 
     table: ``FrameTable.device_arrays()``; frame_ids (B,), input_view (B,) int (index into the 9 views),
-    sup_views (S,) int (indices among the 9 views). Returns the batch dict of ``gem3d_jax.pretrain.losses``.
+    sup_views (S,) int (indices among the 9 views); bounds (2, 3). Returns the batch dict of
+    ``gem3d_jax.pretrain.losses``, with ``sup_pixel_mask`` = supervision pixels that see the workspace.
     """
     rgb_all = table["rgb"][frame_ids]  # (B, V, H, W, 3) uint8
     depth_all = table["depth"][frame_ids].astype(jnp.float32) * ep_lib.DEPTH_SCALE
@@ -273,7 +274,21 @@ def make_batch(table: dict, frame_ids: jax.Array, input_view: jax.Array, sup_vie
         batch["sup_K"] = K[:, sup_views]
         batch["sup_cam2world"] = c2w[:, sup_views]
         batch["sup_mask"] = jnp.ones(batch["sup_rgb"].shape[:2], bool)
+        batch["sup_pixel_mask"] = inside_pixels(depth_all[:, sup_views], K[:, sup_views], c2w[:, sup_views], bounds)
     return batch
+
+
+def inside_pixels(depth: jax.Array, K: jax.Array, c2w: jax.Array, bounds) -> jax.Array:
+    """(..., H, W) bool: pixels whose surface point lies inside the scene bounds.
+
+    The Gaussians live inside the bounds, so the floor and far walls a supervision camera also sees can never be
+    reproduced; the photometric loss (and our masked PSNR) count only pixels that see the workspace (our choice:
+    the paper does not say how it treats background pixels)."""
+    lead = depth.shape[:-2]
+    d = depth.reshape((-1,) + depth.shape[-2:])
+    pts, valid = jax.vmap(geo.backproject)(d, K.reshape(-1, 3, 3), c2w.reshape(-1, 4, 4))
+    ok = valid & geo.in_bounds(pts, jnp.asarray(bounds, jnp.float32))
+    return ok.reshape(lead + depth.shape[-2:])
 
 
 def split_gt(batch: dict, stage_sizes: Sequence[int]) -> dict:

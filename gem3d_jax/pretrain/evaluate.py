@@ -71,7 +71,7 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
         imgs = jax.vmap(lambda gg: render(gg, rig, hs, hs, run.model.loss.background).rgb)(g)
         return p, m, imgs
 
-    preds, masks, renders, gts = [], [], [], []
+    preds, masks, renders, gts, masks_px = [], [], [], [], []
     for s in range(0, len(idx), batch_size):
         ids = idx[s : s + batch_size]
         rgb = jnp.asarray(held.rgb[ids, FRONT_VIEW], jnp.float32) / 255.0
@@ -94,7 +94,9 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
         rgba = jnp.asarray(held.rgba[i]) if held.rgba.shape[1] else None
         obs = env.render_qpos(jnp.asarray(held.qpos[i]), rig, hs, hs, rgba)
         gts.append(np.asarray(obs.rgb))
+        masks_px.append(np.asarray(data_lib.inside_pixels(obs.depth, rig.K, rig.cam2world, bounds)))
     gts = np.stack(gts)
+    masks_px = np.stack(masks_px)
 
     from envs import episodes as ep_lib
 
@@ -115,7 +117,11 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
     mean_cloud = jnp.asarray(tr)[mi]
     cd_mean = np.array([float(geo.chamfer_l2(mean_cloud, jnp.asarray(full[a]))) for a in range(len(idx))])
 
-    psnr = np.asarray(metrics_lib.psnr(jnp.asarray(renders), jnp.asarray(gts)))  # (F, V)
+    psnr_full = np.asarray(metrics_lib.psnr(jnp.asarray(renders), jnp.asarray(gts)))  # (F, V)
+    # PSNR over the pixels that see the workspace (the Gaussians cannot reproduce the floor outside the bounds)
+    err = ((renders - gts) ** 2).mean(-1)
+    mse_in = (err * masks_px).sum((-1, -2)) / np.maximum(masks_px.sum((-1, -2)), 1)
+    psnr = -10.0 * np.log10(np.maximum(mse_in, 1e-10))
     ssim = np.asarray(metrics_lib.ssim(jnp.asarray(renders), jnp.asarray(gts))) if hs >= 11 else np.full_like(psnr, np.nan)
     diag = np.diag(cross)
     pairs_ok = float("nan")
@@ -126,7 +132,7 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
     res = {
         "method": run.method, "frames": int(len(idx)), "novel_views": int(novel_views), "novel_size": int(hs),
         "chamfer_full": float(np.mean(cd_full)), "chamfer_mean_cloud": float(np.mean(cd_mean)),
-        "psnr": float(np.mean(psnr[np.isfinite(psnr)])) if np.isfinite(psnr).any() else float("nan"),
+        "psnr": float(np.mean(psnr)), "psnr_full_image": float(np.mean(psnr_full[np.isfinite(psnr_full)])),
         "ssim": float(np.nanmean(ssim)),
         "input_dependence_pairs": pairs_ok,
         "cross_chamfer_diag": float(np.mean(diag)), "cross_chamfer_offdiag": float(np.mean(cross[~np.eye(len(idx), dtype=bool)])) if len(idx) > 1 else float("nan"),

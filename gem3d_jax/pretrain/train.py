@@ -22,7 +22,7 @@ from flax import nnx
 
 from gem3d_jax import checkpoint as ckpt_lib
 from gem3d_jax import config as config_lib
-from gem3d_jax import state_io, train_utils
+from gem3d_jax import parallel, state_io, train_utils
 from gem3d_jax.progress import progress_bar
 from gem3d_jax.pretrain import data as data_lib
 from gem3d_jax.pretrain import losses
@@ -107,7 +107,7 @@ def train(run, *, progress: bool = True, stop_after: int | None = None) -> dict:
     (tests use it to simulate an interruption). Returns a summary dict."""
     workdir = run.workdir
     os.makedirs(workdir, exist_ok=True)
-    ckpt_lib.check_config(workdir, run, ignore=("workdir",))
+    ckpt_lib.check_config(workdir, run, ignore=("workdir", "train.devices"))
     ensure_data(run, progress)
     ckpt_lib.write_json_atomic(os.path.join(workdir, "config.json"), config_lib.to_dict(run))
 
@@ -117,7 +117,8 @@ def train(run, *, progress: bool = True, stop_after: int | None = None) -> dict:
     dev = table.device_arrays()
     sup = jnp.asarray(data_lib.sup_view_indices(run.data.num_sup_views))
     choices = data_lib.input_view_choices(run.data.input_views)
-    T, B = run.train.steps, run.train.batch_size
+    mesh = parallel.make_mesh(run.train.devices or None)
+    T, B = run.train.steps, parallel.global_batch_size(run.train.batch_size, mesh)
     schedule = data_lib.frame_schedule(table.num_frames, T, B, run.train.repeats, run.train.seed)
     rng = np.random.default_rng(run.train.seed + 1)
     input_views = choices[rng.integers(0, len(choices), size=(T, B))]
@@ -126,9 +127,13 @@ def train(run, *, progress: bool = True, stop_after: int | None = None) -> dict:
     ckptr = ckpt_lib.Checkpointer(workdir)
     start = 0
     if ckptr.latest_step() is not None:
-        state = state_io.restore_tree(ckptr, state)
+        state = parallel.restore_on_mesh(ckptr, state, mesh)
         start = int(state.step)
+    else:
+        state = parallel.put_replicated(state, mesh)
     render_fn = render_fn_for(run)
+    if mesh.devices.size > 1:
+        render_fn = parallel.sharded_render(render_fn, mesh)
     if run.method == "gem3d":
         cfg, loss_fn, delta = run.model, losses.pretrain_loss, run.model.loss.render_delta
         use_views = run.data.num_sup_views > 0
@@ -141,17 +146,20 @@ def train(run, *, progress: bool = True, stop_after: int | None = None) -> dict:
 
     def step_fn(render: bool):
         if render not in steps:
-            steps[render] = losses.make_train_step(graphdef, opt, cfg, render_fn, render, loss_fn=loss_fn)
+            raw = losses.make_train_step(graphdef, opt, cfg, render_fn, render, loss_fn=loss_fn, jit=False)
+            steps[render] = parallel.shard_step(raw, mesh, compiler_options=train_utils.compiler_options(run.train))
         return steps[render]
 
     @jax.jit
     def get_batch(frame_ids, in_views):
-        b = data_lib.make_batch(dev, frame_ids, in_views, sup)
+        b = data_lib.make_batch(dev, frame_ids, in_views, sup, bounds)
         return data_lib.split_gt(b, sizes)
 
-    base_key = jax.random.key(run.train.seed)
+    base_key = parallel.put_replicated(jax.random.key(run.train.seed), mesh)
     log = train_utils.MetricsLog(os.path.join(workdir, "metrics.jsonl"), resume_step=start if start else None)
     bar = progress_bar(total=T, initial=start, desc=f"pretrain {run.method}", unit="step", disable=not progress)
+    if progress and mesh.devices.size > 1:
+        print(parallel.describe(mesh, run.train.batch_size), flush=True)
     first = last = None
     pending = None
     last_ckpt = ckptr.latest_step()
@@ -160,7 +168,7 @@ def train(run, *, progress: bool = True, stop_after: int | None = None) -> dict:
     try:
         for step in range(start, T):
             ids = jnp.asarray(schedule[step])
-            batch = get_batch(ids, jnp.asarray(input_views[step]))
+            batch = parallel.put_batch(get_batch(ids, jnp.asarray(input_views[step])), mesh)
             if step == start:
                 losses.validate_batch(jax.device_get(batch), cfg if run.method == "gem3d" else run.model,
                                       use_render=use_views and step >= delta)

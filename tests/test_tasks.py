@@ -1,0 +1,265 @@
+"""The paper's six tasks (envs/tasks): registry, scenes, success checks, negative tests and scripted experts.
+
+CPU budget: physics is compiled once per *scene* (``execute`` of the scene's first task; both tasks of a scene
+build the identical MJCF and State pytree, so one compiled executable runs both), at one batch size. Every
+physics test of a task reads one batched rollout of ``ROWS`` scenes, computed once per module:
+  rows 0..7   the task's expert on its own variation (variations spread: i % num_variations)
+  row  8      the expert of another variation (the wrong jar / meat / tap; for phone_on_base, its own)
+  row  9      the expert with the release replaced by a hold (the object stays grasped in the target region);
+              for turn_tap (a joint condition) another random sequence
+  rows 10..11 random keyframe sequences (uniform poses in SCENE_BOUNDS, random gripper)
+``step`` is traced with ``jax.eval_shape`` (its values are exercised inside ``execute``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from envs import rollout, scene, tasks, workspace
+from envs.tasks import common as C
+from envs.world import ControlAction, KeyframeAction
+
+N_EXPERT = 8
+ROW_WRONG, ROW_HOLD = 8, 9
+ROWS = 12
+RANDOM_KFS = 4  # random keyframes per random row (the rest of the K slots repeat the last one)
+
+
+# ---------------------------------------------------------------------------------------------- registry
+def test_registry_names_and_scenes():
+    assert tasks.ALL_TASKS == ("close_jar", "open_jar", "meat_off_grill", "meat_on_grill", "turn_tap", "phone_on_base")
+    assert set(sum(tasks.TASK_SCENES.values(), ())) == set(tasks.ALL_TASKS)
+    assert tasks.PRETRAIN_TASKS == ("close_jar", "meat_off_grill", "turn_tap", "phone_on_base")
+    assert "pick_block" not in tasks.ALL_TASKS
+    with pytest.raises(KeyError) as e:
+        tasks.load("close_jars")
+    for n in tasks.ALL_TASKS:
+        assert n in str(e.value)
+    import envs
+
+    assert envs.ALL_TASKS == tasks.ALL_TASKS
+    with pytest.raises(KeyError):
+        envs.load("nope")
+
+
+def test_registry_caches_instances_and_pick_block_loads():
+    a = tasks.load("turn_tap")
+    assert tasks.load("turn_tap") is a
+    pb = tasks.load("pick_block")
+    assert pb.name == "pick_block" and pb.num_expert_keyframes == 3
+
+
+def test_instructions_and_variations():
+    counts = dict(close_jar=20, open_jar=20, meat_off_grill=2, meat_on_grill=2, turn_tap=2, phone_on_base=1)
+    for n, v in counts.items():
+        cls = tasks.task_class(n)
+        assert cls.num_variations == v
+        assert len(set(cls.instructions_of())) == v
+    jar = tasks.load("close_jar")
+    assert jar.instruction(0) == "close the red jar"
+    assert tasks.load("open_jar").instruction(19) == "open the white jar"
+    assert tasks.load("meat_off_grill").instruction(1) == "take the steak off the grill"
+    assert tasks.load("meat_on_grill").instruction(0) == "put the chicken on the grill"
+    assert tasks.load("turn_tap").instruction(0) == "turn left tap"
+    assert tasks.load("phone_on_base").instruction(0) == "put the phone on the base"
+    with pytest.raises(ValueError, match="20"):
+        jar.instruction(20)
+    words = tasks.all_instructions()
+    assert len(words) == 47 and len(set(words)) == 47
+    assert C.COLOUR_NAMES[:4] == ("red", "maroon", "lime", "green") and len(C.COLOUR_RGB) == 20
+
+
+@pytest.mark.parametrize("scene_name", list(tasks.TASK_SCENES))
+def test_scene_models(scene_name):
+    """Tasks of a scene share the MJCF; every colliding pair is in MJX-JAX's table; meshes stay small."""
+    names = tasks.TASK_SCENES[scene_name]
+    envs_ = [tasks.load(n) for n in names]
+    xml = [e.scene_xml() for e in envs_]
+    assert all(x == xml[0] for x in xml)
+    m = envs_[0].mj_model
+    pairs = scene.check_collision_pairs(m)
+    assert 0 < len(pairs) <= 24
+    for i in range(m.nmesh):
+        assert m.mesh_vertnum[i] <= 24
+    assert m.opt.impratio == C.TaskEnv.impratio
+
+
+# ---------------------------------------------------------------------------------------------- rollouts
+def _random_keyframes(key, K: int) -> KeyframeAction:
+    return C.random_keyframes(key, RANDOM_KFS, K)
+
+
+def _hold_keyframes(k: KeyframeAction, K: int) -> KeyframeAction:
+    """The expert with its release (the first open after a close) replaced by staying closed at that pose."""
+    op = np.asarray(k.gripper_open)
+    rel = int(np.nonzero(op[1:] & ~op[:-1])[0][0]) + 1  # first keyframe that opens again
+    idx = np.minimum(np.arange(K), rel)
+    return KeyframeAction.create(k.pos[idx], k.quat[idx], np.where(np.arange(K) >= rel, False, op[idx]),
+                                 k.ignore_collisions[idx])
+
+
+_RESULTS: dict = {}
+_EXEC: dict = {}
+
+
+def _rollout(name: str) -> dict:
+    """One batched rollout of ROWS scenes of task ``name`` (see the module docstring); cached."""
+    if name in _RESULTS:
+        return _RESULTS[name]
+    env = tasks.load(name)
+    scene_env = tasks.load(tasks.TASK_SCENES[tasks.scene_of(name)][0])
+    ex = rollout.compiled(scene_env, "execute")  # shared by both tasks of the scene
+    V, K = env.num_variations, env.num_expert_keyframes
+    rows = np.arange(ROWS)
+    var = np.where(rows < N_EXPERT, rows % V, rows % V).astype(np.int32)
+    keys = jax.random.split(jax.random.key(tasks.ALL_TASKS.index(name) + 1), ROWS)
+    s0 = rollout.compiled(env, "reset")(keys, jnp.asarray(var))
+    exp_var = var.copy()
+    if V > 1:
+        exp_var[ROW_WRONG] = (var[ROW_WRONG] + 1) % V
+    kfs = jax.jit(jax.vmap(env.expert_keyframes))(s0, jnp.asarray(exp_var))
+    assert kfs.pos.shape == (ROWS, K, 3)
+    expert_np = jax.tree.map(np.asarray, kfs)
+    rnd = jax.jit(jax.vmap(lambda k: _random_keyframes(k, K)))(jax.random.split(jax.random.key(99 + len(name)), ROWS))
+    region_task = name != "turn_tap"
+    hold = _hold_keyframes(jax.tree.map(lambda a: a[ROW_HOLD], kfs), K) if region_task else None
+
+    def pick(r):
+        if r >= 10 or (r == ROW_HOLD and not region_task):
+            return jax.tree.map(lambda a: a[r], rnd)
+        if r == ROW_HOLD:
+            return hold
+        return jax.tree.map(lambda a: a[r], kfs)
+
+    run = jax.tree.map(lambda *a: jnp.stack(a), *[pick(r) for r in rows])
+    s = s0
+    for k in range(K):
+        s, dense = ex(s, jax.tree.map(lambda a: a[:, k], run))
+    succ = rollout.compiled(env, "success")
+    region = jax.jit(jax.vmap(env.in_target_region))
+    out = dict(
+        env=env, scene_env=scene_env, s0=s0, s1=s, var=var, expert=expert_np,
+        success=np.asarray(succ(s)), region=np.asarray(region(s)),
+        success0=np.asarray(succ(s0)), region0=np.asarray(region(s0)),
+        finite=bool(np.all(np.isfinite(np.asarray(s.data.qpos))) and np.all(np.isfinite(np.asarray(dense.qpos)))),
+    )
+    _RESULTS[name] = out
+    return out
+
+
+@pytest.mark.parametrize("name", tasks.ALL_TASKS)
+def test_expert_succeeds(name):
+    r = _rollout(name)
+    assert r["finite"]
+    n_ok = int(r["success"][:N_EXPERT].sum())
+    # >= 90 % on a batch of 8 admits no failure; one failure in 8 (87.5 %) is tolerated to keep CI stable.
+    assert n_ok >= N_EXPERT - 1, f"{name}: expert succeeded in {n_ok}/{N_EXPERT}: {r['success'][:N_EXPERT]}"
+
+
+@pytest.mark.parametrize("name", tasks.ALL_TASKS)
+def test_success_false_at_reset(name):
+    r = _rollout(name)
+    assert not r["success0"].any() and not r["region0"].any()
+    env = r["env"]
+    V = env.num_variations
+    reset, succ = rollout.compiled(env, "reset"), rollout.compiled(env, "success")
+    for start in range(0, max(V, ROWS), ROWS):  # every variation (the reset and success of the rollout, reused)
+        v = jnp.arange(start, start + ROWS) % V
+        s = reset(jax.random.split(jax.random.key(5 + start), ROWS), v)
+        assert not np.asarray(succ(s)).any()
+
+
+@pytest.mark.parametrize("name", [n for n in tasks.ALL_TASKS if tasks.task_class(n).num_variations > 1])
+def test_wrong_target_expert_fails(name):
+    r = _rollout(name)
+    assert not r["success"][ROW_WRONG] and not r["region"][ROW_WRONG]
+
+
+@pytest.mark.parametrize("name", [n for n in tasks.ALL_TASKS if n != "turn_tap"])
+def test_not_success_while_grasped_in_region(name):
+    r = _rollout(name)
+    assert r["region"][ROW_HOLD], f"{name}: the held object should be inside the target region"
+    assert not r["success"][ROW_HOLD]
+
+
+def test_random_keyframes_rarely_succeed():
+    n = ok = 0
+    for name in tasks.ALL_TASKS:
+        r = _rollout(name)
+        rows = [10, 11] + ([ROW_HOLD] if name == "turn_tap" else [])
+        ok += int(r["success"][rows].sum())
+        n += len(rows)
+    assert ok <= max(1, math.floor(0.05 * n)), f"random keyframes succeeded in {ok}/{n} episodes"
+
+
+@pytest.mark.parametrize("name", tasks.ALL_TASKS)
+def test_expert_keyframes_well_formed(name):
+    """Inside SCENE_BOUNDS, unit quaternions with w >= 0, every move >= 2 cm or >= 10 deg (a repeated pose only
+    with a gripper change), and the expected static length K."""
+    r = _rollout(name)
+    k = r["expert"]
+    lo, hi = workspace.bounds_array()
+    assert np.all(k.pos >= lo - 1e-6) and np.all(k.pos <= hi + 1e-6)
+    assert np.allclose(np.linalg.norm(k.quat, axis=-1), 1, atol=1e-5) and np.all(k.quat[..., 0] >= -1e-7)
+    home_p = np.broadcast_to(np.asarray(scene.HOME_POS, np.float32), k.pos[:, :1].shape)
+    home_q = np.broadcast_to(np.asarray(scene.DOWN_QUAT, np.float32), k.quat[:, :1].shape)
+    p = np.concatenate([home_p, k.pos], 1)
+    q = np.concatenate([home_q, k.quat], 1)
+    g = np.concatenate([np.ones_like(k.gripper_open[:, :1]), k.gripper_open], 1)
+    dist = np.linalg.norm(np.diff(p, axis=1), axis=-1)
+    ang = 2 * np.arccos(np.clip(np.abs(np.sum(q[:, 1:] * q[:, :-1], -1)), 0, 1))
+    moved = (dist >= 0.02) | (ang >= np.deg2rad(10))
+    changed = g[:, 1:] != g[:, :-1]
+    assert np.all(moved | (changed & (dist < 1e-6) & (ang < 1e-3))), (dist, np.rad2deg(ang), changed)
+
+
+# ---------------------------------------------------------------------------------------------- smoke
+@pytest.mark.parametrize("name", tasks.ALL_TASKS)
+def test_smoke_shapes_step_render_colours(name):
+    r = _rollout(name)
+    env = r["env"]
+    s0 = jax.tree.map(lambda a: a[0], r["s0"])
+    assert s0.data.qpos.shape == (env.mj_model.nq,) and s0.variation.dtype == jnp.int32
+    act = ControlAction(pos=jnp.zeros(3), quat=jnp.array([0.0, 1, 0, 0]), finger=jnp.ones(()))
+    out = jax.eval_shape(env.step, s0, act)
+    assert jax.tree.structure(out) == jax.tree.structure(s0)
+    rgba = np.asarray(jax.vmap(env.geom_rgba)(r["s0"]))
+    assert rgba.shape == (ROWS, env.mj_model.ngeom, 4) and np.all((rgba >= 0) & (rgba <= 1))
+    if name in ("close_jar", "open_jar"):  # the target jar wears the variation's colour
+        t = np.asarray(r["s0"].info["target"])
+        jar_rgb = rgba[np.arange(ROWS), env.jar_vis[t], :3]
+        assert np.allclose(jar_rgb, C.COLOUR_RGB[r["var"]])
+        other = rgba[np.arange(ROWS), env.jar_vis[1 - t], :3]
+        assert not np.any(np.all(np.isclose(other, jar_rgb), -1))
+    try:
+        from envs import cameras
+    except ImportError:  # pragma: no cover
+        pytest.skip("no cameras module")
+    if not hasattr(env, "render"):
+        pytest.skip("no renderer")
+    rig = cameras.front_rig(16, 16)
+    # the scene's first task renders the states of both tasks of the scene (same model, one compile)
+    obs = rollout.compiled(r["scene_env"], "render", height=16, width=16)(r["s1"], rig)
+    assert obs.rgb.shape == (ROWS, 1, 16, 16, 3) and obs.depth.shape == (ROWS, 1, 16, 16)
+    assert np.all(np.isfinite(np.asarray(obs.rgb))) and np.asarray(obs.depth).max() > 0
+
+
+def test_bad_variation_and_layout_bounds():
+    env = tasks.load("phone_on_base")
+    with pytest.raises(ValueError):
+        env.instruction(1)
+    for name in tasks.ALL_TASKS:
+        r = _rollout(name)
+        s0 = r["s0"]
+        m = r["env"].mj_model
+        hand = r["env"].hand_body
+        free_bodies = [b for b in range(m.nbody) if m.body_jntadr[b] >= 0 and b != hand
+                       and m.jnt_type[m.body_jntadr[b]] == mujoco.mjtJoint.mjJNT_FREE]
+        xy = np.asarray(s0.data.xpos[:, free_bodies, :2])
+        assert np.all(np.abs(xy) <= C.SPAWN_HALF + 1e-6), (name, xy)
