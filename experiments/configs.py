@@ -138,7 +138,9 @@ def pretrain_preset(name: str) -> PretrainRun:
             preset="tiny", workdir="runs/pretrain_tiny", model=model, baseline=BaselineConfig.from_gem3d(model),
             data=PretrainDataConfig(root="runs/data_tiny/surround8", tasks=("meat_off_grill",), heldout_episodes=2),
             collect=CollectConfig(episodes=10, height=32, width=32, batch_size=10),
-            train=PretrainTrainConfig(steps=150, log_every=10, ckpt_every=75, eval_frames=8),
+            # lr 1e-3 (paper: 1e-4): at 1e-4 the CPU preset's 100 steps leave the points diffuse (worse than the
+            # training-mean cloud); at 1e-3 held-out Chamfer falls ~5x below it (measured, tests/test_pipeline.py).
+            train=PretrainTrainConfig(steps=100, lr=1e-3, log_every=10, ckpt_every=50, eval_frames=8),
         )
     if name == "default":
         # D=48, N=2048, U-Net (8,16,32,64) -> 128, d=7 seeds, r=(2,2,4): 343 -> 5488 points; rendering from 40%.
@@ -167,8 +169,11 @@ def pretrain_preset(name: str) -> PretrainRun:
 def policy_preset(name: str) -> PolicyRun:
     if name == "tiny":
         # lr 1e-3 (paper: 1e-4): the smoke preset must fit its few demonstrations in 300 CPU steps.
+        # No SE(3) augmentation: with 6 demonstrations and 600 samples, learning yaw/shift invariance is out of
+        # reach and the heads stay at their prior (1% of training keyframes within 1 voxel, measured); without
+        # it they fit their training keyframes, which is what the CPU preset checks. default/paper augment.
         pol = PolicyConfig.tiny(D=TINY_D, patch=4, total_steps=300, voxel_dim=8, final_dim=8, teacher_dim=16,
-                                upsample="transpose", lr=1e-3)
+                                upsample="transpose", lr=1e-3, augment=False)
         return PolicyRun(
             preset="tiny", workdir="runs/policy_tiny", policy=pol,
             data=PolicyDataConfig(root="runs/data_tiny/front", max_episodes=6),

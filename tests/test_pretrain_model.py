@@ -416,3 +416,26 @@ def test_baseline_one_view_mse_and_chamfer(cfg):
     assert np.all(picks[:, 0] == 1) and set(picks[:, 1]) <= {0, 1}
     with pytest.raises(ValueError):
         baseline_loss(m, b, render_fn=stand_in_render, cfg=bcfg, use_render=False, key=jax.random.key(0))
+
+
+def test_merge_partial_input_keeps_far_observed_points_and_tokens():
+    """SnowflakeNet's seed merge: S seeds out; an observed point far from every generated seed is kept and carries
+    its nearest generated seed's token; a fully masked observation leaves the generated seed set unchanged."""
+    from gem3d_jax.pretrain.model import merge_partial_input
+
+    S, N, Q = 8, 16, 4
+    rng = np.random.default_rng(0)
+    seeds = jnp.asarray(rng.uniform(-0.1, 0.1, (1, S, 3)), jnp.float32)
+    tokens = jnp.asarray(rng.normal(size=(1, S, Q)), jnp.float32)
+    obs = jnp.asarray(rng.uniform(-0.1, 0.1, (1, N, 3)), jnp.float32).at[0, 3].set(jnp.array([1.0, 1.0, 1.0]))
+    mask = jnp.ones((1, N), bool)
+    s2, t2 = merge_partial_input(seeds, tokens, obs, mask)
+    assert s2.shape == (1, S, 3) and t2.shape == (1, S, Q)
+    far = np.where(np.all(np.isclose(np.asarray(s2[0]), 1.0), -1))[0]
+    assert len(far) == 1, "the far observed point is one of the seeds"
+    nearest = int(np.argmin(np.sum((np.asarray(seeds[0]) - 1.0) ** 2, -1)))
+    np.testing.assert_allclose(np.asarray(t2[0, far[0]]), np.asarray(tokens[0, nearest]))
+    s3, t3 = merge_partial_input(seeds, tokens, obs, jnp.zeros((1, N), bool))
+    assert sorted(map(tuple, np.asarray(s3[0]).round(6))) == sorted(map(tuple, np.asarray(seeds[0]).round(6)))
+    g = jax.grad(lambda s: jnp.sum(merge_partial_input(s, tokens, obs, mask)[0] ** 2))(seeds)
+    assert np.all(np.isfinite(np.asarray(g))) and float(jnp.abs(g).sum()) > 0

@@ -7,7 +7,8 @@ Gaussians. We report
   9 recorded views (cropped to the bounds);
 * PSNR / SSIM of the splatted Gaussians on 18 virtual cameras that were never supervised
   (``envs.cameras.novel_rig``), against ground truth re-rendered from the stored qpos by the envs ray caster;
-* input dependence: the matrix Chamfer(pred_a, gt_b) over held-out frames (a good model has its diagonal lowest)
+* input dependence: the matrix Chamfer(pred_a, gt_b) over held-out frames (a good model has its diagonal lowest;
+  ``input_dependence_pairs`` counts the pairs of frames from different episodes that it orders right)
   and the Chamfer of an input-independent "training-mean" cloud (an FPS of the union of training GT clouds).
 """
 
@@ -125,10 +126,15 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
     ssim = np.asarray(metrics_lib.ssim(jnp.asarray(renders), jnp.asarray(gts))) if hs >= 11 else np.full_like(psnr, np.nan)
     diag = np.diag(cross)
     pairs_ok = float("nan")
-    # fraction of ordered pairs (a, b != a) with CD(pred_a, gt_a) < CD(pred_a, gt_b)
-    if len(idx) > 1:
-        wins = [(cross[a, a] < cross[a, b]) for a in range(len(idx)) for b in range(len(idx)) if b != a]
-        pairs_ok = float(np.mean(wins))
+    # fraction of ordered pairs (a, b) of frames from *different* episodes (different object layouts) with
+    # CD(pred_a, gt_a) < CD(pred_a, gt_b). Frames of one episode share the layout, so their pairs are coin flips
+    # that say nothing about input dependence; with a single held-out episode every pair a != b counts.
+    ep_of = [held.paths[i] for i in idx]
+    pairs = [(a, b) for a in range(len(idx)) for b in range(len(idx)) if b != a and ep_of[a] != ep_of[b]]
+    if not pairs:
+        pairs = [(a, b) for a in range(len(idx)) for b in range(len(idx)) if b != a]
+    if pairs:
+        pairs_ok = float(np.mean([cross[a, a] < cross[a, b] for a, b in pairs]))
     res = {
         "method": run.method, "frames": int(len(idx)), "novel_views": int(novel_views), "novel_size": int(hs),
         "chamfer_full": float(np.mean(cd_full)), "chamfer_mean_cloud": float(np.mean(cd_mean)),

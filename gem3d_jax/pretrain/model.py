@@ -162,6 +162,10 @@ class ReconstructorConfig:
       8 MiB of float32; the decoder is ~45% of the model).
     n_knn: skip-transformer neighbours (SnowflakeNet 16).
     knn_pos_scale: the skip-transformer sees box-normalised positions times this (not given; 10).
+    merge_input: SnowflakeNet's seed merge: the d^3 generated seeds and the observed (FPS-sampled input) points
+      are pooled and farthest-point-sampled back to d^3 seeds before the SPD stages; an observed seed carries the
+      token of its nearest generated seed. GEM3D's Alg. 2 is silent; without it the tiny CPU preset's
+      reconstruction stays input-independent (a mean scene) for its whole run, so we follow SnowflakeNet.
     """
 
     d: int = 7
@@ -183,6 +187,7 @@ class ReconstructorConfig:
     spd_dim: int = 96
     n_knn: int = 16
     knn_pos_scale: float = 10.0
+    merge_input: bool = True
 
     def __post_init__(self):
         _check_positive("ReconstructorConfig.d", self.d)
@@ -586,6 +591,27 @@ class GaussianHead(nnx.Module):
 # The whole model
 
 
+def merge_partial_input(seeds: jax.Array, tokens: jax.Array, observed: jax.Array, observed_mask: jax.Array
+                        ) -> tuple[jax.Array, jax.Array]:
+    """SnowflakeNet's seed merge: FPS(generated seeds U observed points) back to S seeds.
+
+    seeds (B, S, 3), tokens (B, S, Q), observed (B, N, 3) world metres with observed_mask (B, N).
+    Returns seeds (B, S, 3) and tokens (B, S, Q); an observed point takes the token of its nearest generated seed.
+    FPS starts at generated seed 0; the selection carries no gradient, the chosen generated seeds do.
+    """
+    S = seeds.shape[1]
+
+    def one(s, t, p, m):
+        p = jax.lax.stop_gradient(p)
+        pool = jnp.concatenate([s, p], 0)
+        mask = jnp.concatenate([jnp.ones((S,), bool), m], 0)
+        idx, _ = geo.farthest_point_sample(jax.lax.stop_gradient(pool), mask, S)
+        near = geo.nearest_index(p, s)
+        return pool[idx], jnp.concatenate([t, t[near]], 0)[idx]
+
+    return jax.vmap(one)(seeds, tokens, observed, observed_mask)
+
+
 class GEM3D(nnx.Module):
     """GEM3D pretraining model: Extractor3D + SeedGenerator + PointDecoder + GaussianHead.
 
@@ -614,6 +640,8 @@ class GEM3D(nnx.Module):
         F, aux = self.extractor(rgb, points, valid)
         seeds, tokens, saux = self.seeds(F)
         aux = {**aux, **saux}
+        if self.cfg.recon.merge_input:
+            seeds, tokens = merge_partial_input(seeds, tokens, aux["points"], aux["point_mask"])
         pts = (seeds, *self.decoder(seeds, tokens, F))
         gauss = self.gaussian_head(pts[-1], F)[0] if with_gaussians else None
         return dict(F=F, points=pts, gaussians=gauss, aux=aux)
