@@ -58,7 +58,8 @@ def test_pretraining_checkpoint_and_config(tiny):
 
 @pytest.mark.xfail(strict=False, reason=(
     "not met on the tiny CPU preset: after its 300 steps (batch 2) 5% of the 73 training keyframes are within "
-    "1 voxel and +-1 rotation bin (600 steps: 22%, batch 4 x 300: 8%; measured 2026-12-14); the issue's 80% needs "
+    "1 voxel and +-1 rotation bin (600 steps: 22%, batch 4: 8%, lr 3e-3: 14%, no distillation: 8%; measured "
+    "2026-12-14); the issue's 80% needs "
     "a longer run than CI's budget allows"))
 def test_policy_learned_its_training_keyframes(tiny):
     """Translation argmax within 1 voxel and all rotation bins within +-1 on >= 80% of training keyframes."""

@@ -3,11 +3,12 @@
 CPU budget: physics is compiled once per *scene* (``execute`` of the scene's first task; both tasks of a scene
 build the identical MJCF and State pytree, so one compiled executable runs both), at one batch size. Every
 physics test of a task reads one batched rollout of ``ROWS`` scenes, computed once per module:
-  rows 0..7   the task's expert on its own variation (variations spread: i % num_variations)
-  row  8      the expert of another variation (the wrong jar / meat / tap; for phone_on_base, its own)
-  row  9      the expert with the release replaced by a hold (the object stays grasped in the target region);
+  rows 0..5   the task's expert on its own variation (variations spread: i % num_variations)
+  row  6      the expert of another variation (the wrong jar / meat / tap; for phone_on_base, its own)
+  row  7      the expert with the release replaced by a hold (the object stays grasped in the target region);
               for turn_tap (a joint condition) another random sequence
-  rows 10..11 random keyframe sequences (uniform poses in SCENE_BOUNDS, random gripper)
+  rows 8..9   random keyframe sequences (uniform poses in SCENE_BOUNDS, random gripper)
+ROWS = 10 is the tiny pretraining collection's batch (conftest): the grill's ``execute`` compiled there is reused.
 ``step`` is traced with ``jax.eval_shape`` (its values are exercised inside ``execute``).
 """
 
@@ -25,9 +26,9 @@ from envs import rollout, scene, tasks, workspace
 from envs.tasks import common as C
 from envs.world import ControlAction, KeyframeAction
 
-N_EXPERT = 8
-ROW_WRONG, ROW_HOLD = 8, 9
-ROWS = 12
+N_EXPERT = 6
+ROW_WRONG, ROW_HOLD = 6, 7
+ROWS = 10
 RANDOM_KFS = 4  # random keyframes per random row (the rest of the K slots repeat the last one)
 
 
@@ -131,7 +132,7 @@ def _rollout(name: str) -> dict:
     hold = _hold_keyframes(jax.tree.map(lambda a: a[ROW_HOLD], kfs), K) if region_task else None
 
     def pick(r):
-        if r >= 10 or (r == ROW_HOLD and not region_task):
+        if r >= ROW_HOLD + 1 or (r == ROW_HOLD and not region_task):
             return jax.tree.map(lambda a: a[r], rnd)
         if r == ROW_HOLD:
             return hold
@@ -158,8 +159,8 @@ def test_expert_succeeds(name):
     r = _rollout(name)
     assert r["finite"]
     n_ok = int(r["success"][:N_EXPERT].sum())
-    # >= 90 % on a batch of 8 admits no failure; one failure in 8 (87.5 %) is tolerated to keep CI stable.
-    assert n_ok >= N_EXPERT - 1, f"{name}: expert succeeded in {n_ok}/{N_EXPERT}: {r['success'][:N_EXPERT]}"
+    # the issue's >= 90 % on a batch of 6 admits no failure (the experts succeed 100/100, results/expert_success.md)
+    assert n_ok == N_EXPERT, f"{name}: expert succeeded in {n_ok}/{N_EXPERT}: {r['success'][:N_EXPERT]}"
 
 
 @pytest.mark.parametrize("name", tasks.ALL_TASKS)
@@ -192,7 +193,7 @@ def test_random_keyframes_rarely_succeed():
     n = ok = 0
     for name in tasks.ALL_TASKS:
         r = _rollout(name)
-        rows = [10, 11] + ([ROW_HOLD] if name == "turn_tap" else [])
+        rows = [ROW_HOLD + 1, ROW_HOLD + 2] + ([ROW_HOLD] if name == "turn_tap" else [])
         ok += int(r["success"][rows].sum())
         n += len(rows)
     assert ok <= max(1, math.floor(0.05 * n)), f"random keyframes succeeded in {ok}/{n} episodes"
