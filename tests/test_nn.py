@@ -262,3 +262,34 @@ def test_small_cnn_per_pixel_features():
     assert y.shape == (2, 12, 10, 6) and _finite(y)
     grads = _grads(cnn, lambda m, a: m(a) ** 2, x)
     assert _finite(grads) and float(jnp.abs(grads["c1"]["kernel"][...]).sum()) > 0
+
+
+def test_fast_convs_equal_flax_convs():
+    """PatchConv3D = nnx.Conv(k=stride=p, VALID), PatchConvTranspose3D = nnx.ConvTranspose(k=stride=p, VALID) and
+    conv3d_same's 'shift' = its 'lax' path (nnx.Conv SAME), on random inputs with shared kernels, values and grads."""
+    from gem3d_jax.nn.layers import PatchConv3D, PatchConvTranspose3D, conv3d_same
+
+    rngs = nnx.Rngs(0)
+    x = jax.random.normal(jax.random.key(1), (2, 8, 8, 8, 3))
+    pc = PatchConv3D(3, 5, 4, rngs=rngs)
+    ref = nnx.Conv(3, 5, (4, 4, 4), strides=4, padding="VALID", rngs=rngs)
+    ref.kernel.value, ref.bias.value = pc.kernel[...], pc.bias[...] + 0.1
+    pc.bias.value = ref.bias[...]
+    np.testing.assert_allclose(np.asarray(pc(x)), np.asarray(ref(x)), atol=1e-5)
+
+    g = jax.random.normal(jax.random.key(2), (2, 2, 2, 2, 3))
+    pt = PatchConvTranspose3D(3, 5, 4, rngs=rngs)
+    reft = nnx.ConvTranspose(3, 5, (4, 4, 4), strides=4, padding="VALID", rngs=rngs)
+    reft.kernel.value, reft.bias.value = pt.kernel[...], pt.bias[...]
+    np.testing.assert_allclose(np.asarray(pt(g)), np.asarray(reft(g)), atol=1e-5)
+
+    for k in (1, 2, 3):
+        w = jax.random.normal(jax.random.key(3 + k), (k, k, k, 3, 4))
+        a, b = conv3d_same(x, w, "shift"), conv3d_same(x, w, "lax")
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)
+        ga = jax.grad(lambda xx, ww: jnp.sum(jnp.sin(conv3d_same(xx, ww, "shift"))), (0, 1))(x, w)
+        gb = jax.grad(lambda xx, ww: jnp.sum(jnp.sin(conv3d_same(xx, ww, "lax"))), (0, 1))(x, w)
+        for u, v in zip(ga, gb):
+            np.testing.assert_allclose(np.asarray(u), np.asarray(v), atol=1e-3, rtol=1e-4)
+    with pytest.raises(ValueError, match="'nope'"):
+        conv3d_same(x, w, "nope")

@@ -194,10 +194,8 @@ def depth_to_space3d(x: jax.Array, p: int) -> jax.Array:
     return x.reshape(b, X * p, Y * p, Z * p, c)
 
 
-class PatchConv3D(nnx.Module):
-    """Conv3D with kernel = stride = p, VALID padding (PerAct's patchify), computed as space-to-depth + matmul.
-    (B, D, D, D, C_in) -> (B, D/p, D/p, D/p, C_out). Same function as ``nnx.Conv(C_in, C_out, (p,)*3, strides=p,
-    padding='VALID')`` with the same kernel layout."""
+class _PatchKernel(nnx.Module):
+    """Shared parameters of the kernel = stride = p convolutions: kernel (p, p, p, C_in, C_out), bias (C_out,)."""
 
     def __init__(self, in_features: int, out_features: int, p: int, *, dtype=jnp.float32, kernel_init=None,
                  rngs: nnx.Rngs):
@@ -205,6 +203,12 @@ class PatchConv3D(nnx.Module):
         self.p, self.dtype = int(p), dtype
         self.kernel = nnx.Param(init(rngs.params(), (p, p, p, in_features, out_features)))
         self.bias = nnx.Param(jnp.zeros((out_features,)))
+
+
+class PatchConv3D(_PatchKernel):
+    """Conv3D with kernel = stride = p, VALID padding (PerAct's patchify), computed as space-to-depth + matmul.
+    (B, D, D, D, C_in) -> (B, D/p, D/p, D/p, C_out). Same function as ``nnx.Conv(C_in, C_out, (p,)*3, strides=p,
+    padding='VALID')`` with the same kernel layout."""
 
     def __call__(self, x: jax.Array) -> jax.Array:
         p = self.p
@@ -212,17 +216,10 @@ class PatchConv3D(nnx.Module):
         return space_to_depth3d(x.astype(self.dtype), p) @ w + self.bias[...].astype(self.dtype)
 
 
-class PatchConvTranspose3D(nnx.Module):
+class PatchConvTranspose3D(_PatchKernel):
     """ConvTranspose3D with kernel = stride = p, VALID: every input voxel writes its own p^3 block, i.e. a matmul
     followed by depth-to-space. (B, G, G, G, C_in) -> (B, pG, pG, pG, C_out). Kernel layout (p, p, p, C_in, C_out)
     as ``nnx.ConvTranspose``; the test checks it against ``nnx.ConvTranspose(..., strides=p, padding='VALID')``."""
-
-    def __init__(self, in_features: int, out_features: int, p: int, *, dtype=jnp.float32, kernel_init=None,
-                 rngs: nnx.Rngs):
-        init = kernel_init or nnx.initializers.lecun_normal()
-        self.p, self.dtype = int(p), dtype
-        self.kernel = nnx.Param(init(rngs.params(), (p, p, p, in_features, out_features)))
-        self.bias = nnx.Param(jnp.zeros((out_features,)))
 
     def __call__(self, x: jax.Array) -> jax.Array:
         p = self.p
