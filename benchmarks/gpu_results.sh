@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# One self-contained results call on the GPU machine (each call there starts on a bare machine, at most 10 minutes).
+#
+#   STAGE=pretrain PRESET=default bash benchmarks/gpu_results.sh   # #5: GEM3D and ManiGaussian pretraining + eval,
+#                                                                  #     the PerAct row of the view-shift table beside
+#   STAGE=policy   PRESET=default bash benchmarks/gpu_results.sh   # #7: the GEM3D row (teacher carried in runs/),
+#                                                                  #     then #3's collection benchmarks
+#
+# Independent jobs share the one GPU (each JAX process takes a fixed slice of its memory), so the wall times
+# recorded in the rows are under contention; throughput benchmarks (#3) run alone at the end. Everything a
+# later call needs is copied under $OUT: the teacher's config and exported parameters, results/*.csv, logs.
+# Budget: every job has a timeout so that the whole command returns before the 600 s limit.
+set -u
+PRESET=${PRESET:-default}
+STAGE=${STAGE:-pretrain}
+BUDGET=${BUDGET:-570}
+OUT=${OUT:-/tmp/out}
+TASKS=${TASKS:-phone_on_base,meat_on_grill,turn_tap}
+STEPS=${STEPS:-}
+EPISODES=${EPISODES:-}
+PRETRAIN_ARGS=${PRETRAIN_ARGS:-}  # overrides for both pretraining runs, e.g. "--collect.episodes 30"
+LOG=$OUT/logs
+mkdir -p "$LOG" "$OUT/results" "$OUT/runs"
+T0=$(date +%s)
+left() { echo $((BUDGET - ($(date +%s) - T0))); }
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+extra=()
+[ -n "$STEPS" ] && extra+=(--steps "$STEPS")
+[ -n "$EPISODES" ] && extra+=(--episodes "$EPISODES")
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$LOG/device.txt" 2>&1 || true
+git rev-parse --short HEAD > "$LOG/commit.txt" 2>/dev/null || true
+
+save_pretrain() {  # copy what the policy call needs (config + exported params) and the evaluation
+  for w in runs/pretrain_${PRESET} runs/pretrain_${PRESET}_manigaussian; do
+    [ -d "$w" ] || continue
+    mkdir -p "$OUT/$w/export"
+    cp -f "$w"/config.json "$w"/eval.json "$w"/metrics.jsonl "$w"/novel_views.png "$OUT/$w/" 2>/dev/null
+    cp -f "$w"/export/* "$OUT/$w/export/" 2>/dev/null
+  done
+}
+save_results() { cp -f results/viewshift_${PRESET}.* "$OUT/results/" 2>/dev/null; true; }
+
+if [ "$STAGE" = pretrain ]; then
+  # PerAct (no teacher) starts at once: front-view demonstrations, training, evaluation.
+  timeout $(( $(left) - 15 )) python -m experiments.table --preset "$PRESET" --name "viewshift_${PRESET}" \
+      --tasks "$TASKS" --methods peract "${extra[@]}" > "$LOG/table_peract.txt" 2>&1 &
+  TABLE=$!
+  # the pretraining data, once, for both methods
+  python - $PRETRAIN_ARGS > "$LOG/collect_pretrain.txt" 2>&1 <<EOF
+import sys
+from envs.rollout import enable_compilation_cache
+enable_compilation_cache()
+from experiments import configs
+from gem3d_jax import config as config_lib
+from gem3d_jax.pretrain import train
+train.ensure_data(config_lib.apply_overrides(configs.pretrain_preset("$PRESET"), sys.argv[1:]), progress=False)
+EOF
+  echo "collected pretraining data at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+  timeout $(( $(left) - 10 )) python -m experiments.pretrain --preset "$PRESET" $PRETRAIN_ARGS > "$LOG/pretrain_gem3d.txt" 2>&1 &
+  G=$!
+  timeout $(( $(left) - 10 )) python -m experiments.pretrain --preset "$PRESET" --method manigaussian $PRETRAIN_ARGS \
+      > "$LOG/pretrain_manigaussian.txt" 2>&1 &
+  M=$!
+  wait $G; echo "gem3d pretrain rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+  wait $M; echo "manigaussian pretrain rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+  save_pretrain
+  wait $TABLE; echo "peract table rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+  save_results
+elif [ "$STAGE" = policy ]; then
+  # the GEM3D row, with the teacher trained by the pretrain call (carried into runs/pretrain_$PRESET)
+  timeout $(( $(left) - 200 )) python -m experiments.table --preset "$PRESET" --name "viewshift_${PRESET}" \
+      --tasks "$TASKS" --methods gem3d "${extra[@]}" > "$LOG/table_gem3d.txt" 2>&1
+  echo "gem3d table rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+  save_results
+  # #3 throughput, alone on the GPU: all four pretraining scenes, 1,024 scenes, expert rollouts
+  timeout $(( $(left) - 5 )) python -m benchmarks.bench_env --tasks close_jar,meat_off_grill,turn_tap,phone_on_base \
+      --scenes 1024 --expert 1024 --repeats 2 --out "$OUT/env_1024.md" > "$LOG/bench_env.txt" 2>&1
+  echo "bench_env rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+else
+  echo "unknown STAGE=$STAGE (pretrain | policy)"; exit 2
+fi
+echo "done at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+cat "$LOG/timeline.txt"
+tail -n 3 "$LOG"/*.txt
