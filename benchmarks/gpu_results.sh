@@ -36,9 +36,17 @@ save_pretrain() {  # copy what the policy call needs (config + exported params) 
     mkdir -p "$OUT/$w/export"
     cp -f "$w"/config.json "$w"/eval.json "$w"/metrics.jsonl "$w"/novel_views.png "$OUT/$w/" 2>/dev/null
     cp -f "$w"/export/* "$OUT/$w/export/" 2>/dev/null
+    # killed before its export: keep the latest orbax checkpoint (restore_model falls back to it)
+    [ -f "$w/export/params.npz" ] || cp -r "$w"/ckpt "$OUT/$w/" 2>/dev/null
   done
 }
-save_results() { cp -f results/viewshift_${PRESET}.* "$OUT/results/" 2>/dev/null; true; }
+save_results() {
+  cp -f results/viewshift_${PRESET}.* "$OUT/results/" 2>/dev/null
+  for d in runs/policy_${PRESET}_viewshift*; do  # the policies' training curves
+    [ -d "$d" ] && mkdir -p "$OUT/$d" && cp -f "$d"/metrics.jsonl "$d"/config.json "$OUT/$d/" 2>/dev/null
+  done
+  true
+}
 
 if [ "$STAGE" = pretrain ]; then
   # PerAct (no teacher) starts at once: front-view demonstrations, training, evaluation.
@@ -76,8 +84,48 @@ elif [ "$STAGE" = policy ]; then
   timeout $(( $(left) - 5 )) python -m benchmarks.bench_env --tasks close_jar,meat_off_grill,turn_tap,phone_on_base \
       --scenes 1024 --expert 1024 --repeats 2 --out "$OUT/env_1024.md" > "$LOG/bench_env.txt" 2>&1
   echo "bench_env rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+elif [ "$STAGE" = all ]; then
+  # Everything in one call (when device time allows only one): the pretraining data (one process per task),
+  # GEM3D and ManiGaussian pretraining side by side (#5), the PerAct row from the start and the GEM3D row as soon as
+  # its teacher exists (#7). Front-view demonstrations are collected once, by the PerAct run; the GEM3D run waits
+  # for them.
+  timeout $(( $(left) - 15 )) python -m experiments.table --preset "$PRESET" --name "viewshift_${PRESET}" \
+      --tasks "$TASKS" --methods peract "${extra[@]}" > "$LOG/table_peract.txt" 2>&1 &
+  TABLE=$!
+  read -r ROOT PTASKS H W < <(python -c "
+from experiments import configs; from gem3d_jax import config as c; import sys
+r = c.apply_overrides(configs.pretrain_preset('$PRESET'), sys.argv[1:])
+print(r.data.root, ','.join(r.data.tasks), r.collect.height, r.collect.width)" $PRETRAIN_ARGS)
+  NEP=$(python -c "
+from experiments import configs; from gem3d_jax import config as c; import sys
+print(c.apply_overrides(configs.pretrain_preset('$PRESET'), sys.argv[1:]).collect.episodes)" $PRETRAIN_ARGS)
+  pids=()
+  for t in ${PTASKS//,/ }; do
+    python -m experiments.collect --task "$t" --episodes "$NEP" --views surround8 --height "$H" --width "$W" \
+        --batch-size "$NEP" --out "$ROOT" > "$LOG/collect_pretrain_$t.txt" 2>&1 &
+    pids+=($!)
+  done
+  for p in "${pids[@]}"; do wait "$p"; done
+  echo "collected pretraining data at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+  timeout $(( $(left) - 10 )) python -m experiments.pretrain --preset "$PRESET" --method manigaussian $PRETRAIN_ARGS \
+      > "$LOG/pretrain_manigaussian.txt" 2>&1 &
+  M=$!
+  timeout $(( $(left) - 10 )) python -m experiments.pretrain --preset "$PRESET" $PRETRAIN_ARGS > "$LOG/pretrain_gem3d.txt" 2>&1
+  echo "gem3d pretrain rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+  save_pretrain
+  NT=$(echo "$TASKS" | tr ',' '\n' | grep -c .)
+  while [ "$(grep -c 'expert success' "$LOG/table_peract.txt")" -lt "$NT" ] && kill -0 $TABLE 2>/dev/null; do sleep 2; done
+  timeout $(( $(left) - 8 )) python -m experiments.table --preset "$PRESET" --name "viewshift_${PRESET}_gem3d" \
+      --tasks "$TASKS" --methods gem3d "${extra[@]}" > "$LOG/table_gem3d.txt" 2>&1 &
+  G=$!
+  wait $M; echo "manigaussian pretrain rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+  save_pretrain
+  wait $TABLE; echo "peract table rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+  wait $G; echo "gem3d table rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+  cp -f results/viewshift_${PRESET}_gem3d.* "$OUT/results/" 2>/dev/null
+  save_results
 else
-  echo "unknown STAGE=$STAGE (pretrain | policy)"; exit 2
+  echo "unknown STAGE=$STAGE (pretrain | policy | all)"; exit 2
 fi
 echo "done at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
 cat "$LOG/timeline.txt"
