@@ -18,6 +18,7 @@ OUT=${OUT:-/tmp/out}
 TASKS=${TASKS:-phone_on_base,meat_on_grill,turn_tap}
 STEPS=${STEPS:-}
 EPISODES=${EPISODES:-}
+TABLES=${TABLES:-1}  # STAGE=all: 0 = pretraining only (#5)
 PRETRAIN_ARGS=${PRETRAIN_ARGS:-}  # overrides for both pretraining runs, e.g. "--collect.episodes 30"
 LOG=$OUT/logs
 mkdir -p "$LOG" "$OUT/results" "$OUT/runs"
@@ -89,9 +90,12 @@ elif [ "$STAGE" = all ]; then
   # GEM3D and ManiGaussian pretraining side by side (#5), the PerAct row from the start and the GEM3D row as soon as
   # its teacher exists (#7). Front-view demonstrations are collected once, by the PerAct run; the GEM3D run waits
   # for them.
-  timeout $(( $(left) - 15 )) python -m experiments.table --preset "$PRESET" --name "viewshift_${PRESET}" \
-      --tasks "$TASKS" --methods peract "${extra[@]}" > "$LOG/table_peract.txt" 2>&1 &
-  TABLE=$!
+  TABLE=
+  if [ "$TABLES" = 1 ]; then
+    timeout $(( $(left) - 15 )) python -m experiments.table --preset "$PRESET" --name "viewshift_${PRESET}" \
+        --tasks "$TASKS" --methods peract "${extra[@]}" > "$LOG/table_peract.txt" 2>&1 &
+    TABLE=$!
+  fi
   read -r ROOT PTASKS H W < <(python -c "
 from experiments import configs; from gem3d_jax import config as c; import sys
 r = c.apply_overrides(configs.pretrain_preset('$PRESET'), sys.argv[1:])
@@ -113,15 +117,18 @@ print(c.apply_overrides(configs.pretrain_preset('$PRESET'), sys.argv[1:]).collec
   timeout $(( $(left) - 10 )) python -m experiments.pretrain --preset "$PRESET" $PRETRAIN_ARGS > "$LOG/pretrain_gem3d.txt" 2>&1
   echo "gem3d pretrain rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
   save_pretrain
-  NT=$(echo "$TASKS" | tr ',' '\n' | grep -c .)
-  while [ "$(grep -c 'expert success' "$LOG/table_peract.txt")" -lt "$NT" ] && kill -0 $TABLE 2>/dev/null; do sleep 2; done
-  timeout $(( $(left) - 8 )) python -m experiments.table --preset "$PRESET" --name "viewshift_${PRESET}_gem3d" \
-      --tasks "$TASKS" --methods gem3d "${extra[@]}" > "$LOG/table_gem3d.txt" 2>&1 &
-  G=$!
+  G=
+  if [ "$TABLES" = 1 ]; then
+    NT=$(echo "$TASKS" | tr ',' '\n' | grep -c .)
+    while [ "$(grep -c 'expert success' "$LOG/table_peract.txt")" -lt "$NT" ] && kill -0 $TABLE 2>/dev/null; do sleep 2; done
+    timeout $(( $(left) - 8 )) python -m experiments.table --preset "$PRESET" --name "viewshift_${PRESET}_gem3d" \
+        --tasks "$TASKS" --methods gem3d "${extra[@]}" > "$LOG/table_gem3d.txt" 2>&1 &
+    G=$!
+  fi
   wait $M; echo "manigaussian pretrain rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
   save_pretrain
-  wait $TABLE; echo "peract table rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
-  wait $G; echo "gem3d table rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
+  if [ -n "$TABLE" ]; then wait $TABLE; echo "peract table rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"; fi
+  if [ -n "$G" ]; then wait $G; echo "gem3d table rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"; fi
   cp -f results/viewshift_${PRESET}_gem3d.* "$OUT/results/" 2>/dev/null
   save_results
 else
