@@ -5,8 +5,14 @@
 #                                                                  #     the PerAct row of the view-shift table beside
 #   STAGE=policy   PRESET=default bash benchmarks/gpu_results.sh   # #7: the GEM3D row (teacher carried in runs/),
 #                                                                  #     then #3's collection benchmarks
+#   STAGE=all      PRESET=default bash benchmarks/gpu_results.sh   # both in one call (TABLES=0: pretraining only)
 #
-# Independent jobs share the one GPU (each JAX process takes a fixed slice of its memory), so the wall times
+# Knobs (environment): TASKS (view-shift tasks), STEPS / EPISODES (policy steps, evaluation episodes per task and
+# shift), PRETRAIN_ARGS (overrides for both pretraining runs), BUDGET (seconds the whole command may take).
+# Checked end to end on CPU: PRESET=tiny TASKS=meat_on_grill STEPS=20 EPISODES=2 for every stage (the
+# 1,024-scene benchmark excepted).
+#
+# Independent jobs share the one GPU (no JAX process preallocates its memory), so the wall times
 # recorded in the rows are under contention; throughput benchmarks (#3) run alone at the end. Everything a
 # later call needs is copied under $OUT: the teacher's config and exported parameters, results/*.csv, logs.
 # Budget: every job has a timeout so that the whole command returns before the 600 s limit.

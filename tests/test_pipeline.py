@@ -7,8 +7,6 @@ from __future__ import annotations
 import json
 import os
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -56,37 +54,35 @@ def test_pretraining_checkpoint_and_config(tiny):
     assert size < 16 * 2**20
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "not met on the tiny CPU preset: after its 300 steps (batch 2) 5% of the 73 training keyframes are within "
-    "1 voxel and +-1 rotation bin (600 steps: 22%, batch 4: 8%, lr 3e-3: 14%, no distillation: 8%; measured "
-    "2026-12-14); the issue's 80% needs "
-    "a longer run than CI's budget allows"))
-def test_policy_learned_its_training_keyframes(tiny):
-    """Translation argmax within 1 voxel and all rotation bins within +-1 on >= 80% of training keyframes."""
-    from gem3d_jax.policy import data as pdata
-    from gem3d_jax.policy import labels as lab
+@pytest.fixture(scope="module")
+def fit(tiny):
     from gem3d_jax.policy.agent import Agent
+    from gem3d_jax.policy.fit import training_fit
 
-    agent = Agent.load(tiny["policy"])
-    cfg = agent.cfg
-    table = pdata.load_transitions(agent.run.data, agent.tokenizer)
-    dev = table.device_arrays()
-    ids = jnp.arange(table.num_transitions)
-    b = jax.jit(lambda i: pdata.make_batch(dev, i, with_next=False))(ids)
-    from envs.episodes import DEPTH_SCALE
+    return training_fit(Agent.load(tiny["policy"]))
 
-    depth = dev["frames"]["depth"][dev["trans"]["obs"]].astype(jnp.float32) * DEPTH_SCALE
-    obs = {"rgb": b["rgb"], "depth": depth, "K": dev["frames"]["K"][dev["trans"]["obs"]],
-           "cam2world": dev["frames"]["cam2world"][dev["trans"]["obs"]], "proprio": b["proprio"],
-           "lang_ids": b["lang_ids"], "lang_mask": b["lang_mask"]}
-    act = agent.act(obs)
-    bounds = cfg.bounds_array
-    pred = lab.encode_action(act.pos, act.quat, act.gripper_open, act.ignore_collisions, bounds, cfg.D)
-    true = lab.encode_action(b["action_pos"], b["action_quat"], b["action_grip"], b["action_coll"], bounds, cfg.D)
-    t_ok = np.all(np.abs(np.asarray(pred.trans_idx) - np.asarray(true.trans_idx)) <= 1, -1)
-    r_ok = np.all(np.asarray(lab.rot_bin_distance(pred.rot_bins, true.rot_bins, cfg.rot_bins)) <= 1, -1)
-    frac = float(np.mean(t_ok & r_ok))
-    assert frac >= 0.8, f"only {frac:.2f} of {len(t_ok)} training keyframes within 1 voxel / 1 bin"
+
+def test_training_fit_reports_fractions(fit):
+    """The fit report (experiments/fit.py, gem3d_jax/policy/fit.py) covers every training keyframe, gives fractions,
+    and 'both' never exceeds either part."""
+    r = fit
+    assert r["n"] > 20, r
+    for k in ("trans", "rot", "both", "grip", "prior_rot"):
+        assert 0.0 <= r[k] <= 1.0, (k, r)
+    assert r["both"] <= min(r["trans"], r["rot"]) + 1e-9, r
+    # the meat's yaw changes per episode and the rotation labels follow it: the prior is well below 1
+    assert r["prior_rot"] < 0.5, r
+
+
+@pytest.mark.xfail(strict=False, reason=(
+    "not met by the tiny CPU preset within CI's budget: after its 300 steps (batch 2) 12-15% of the 73 training "
+    "keyframes are within 1 voxel and +-1 rotation bin (measured 2026-12-16; 600 steps: 23%). A 3,000-step CPU run "
+    "of the same preset (results/policy_fit_tiny.md, ~19 min) reaches 81% at step 2,400 and 71% at 3,000: the labels "
+    "are learned, but ~8x more steps than CI can spend"))
+def test_policy_learned_its_training_keyframes(fit):
+    """Translation argmax within 1 voxel and all rotation bins within +-1 on >= 80% of training keyframes."""
+    r = fit
+    assert r["both"] >= 0.8, f"only {r['both']:.2f} of {r['n']} training keyframes within 1 voxel / 1 bin: {r}"
 
 
 def test_policy_run_files_and_eval(tiny):
@@ -124,3 +120,12 @@ def test_config_mismatch_is_refused(tiny, tmp_path):
     run = dataclasses.replace(run, workdir=tiny["teacher"], train=dataclasses.replace(run.train, lr=3e-4))
     with pytest.raises(ckpt_lib.ConfigMismatchError, match=r"train\.lr: 0\.001 != 0\.0003"):
         ptrain.train(run, progress=False)
+
+
+def test_fit_cli_names_bad_steps(tiny, tmp_path):
+    from experiments import fit as fit_cli
+
+    with pytest.raises(SystemExit, match=r"--steps \[7\]: .* has checkpoints at \[240, 300\]"):
+        fit_cli.main(["--checkpoint", tiny["policy"], "--steps", "7"])
+    with pytest.raises(SystemExit, match="no policy run there"):
+        fit_cli.main(["--checkpoint", str(tmp_path)])
