@@ -45,7 +45,9 @@ def test_oracle_keeps_expert_success(tiny, D):
     from envs import rollout
 
     env = envs.load(POLICY_TASK)
-    n, seed = 8, 5
+    # 16 episodes: with 8, one episode is 12.5 points and a single platform-dependent physics flip (XLA:CPU codegen
+    # differs between CPUs) failed the 90% bound at D=100; on 16 the oracle keeps 15/16 at D=48 and D=100 (measured)
+    n, seed = 16, 5
     r = evaluation.run_episodes(env, OracleAgent(env, workspace.bounds_array(), D), task=POLICY_TASK,
                                 instruction_of=env.instruction, num_episodes=n, height=32, width=32,
                                 max_keyframes=env.num_expert_keyframes, batch_size=B, seed=seed)
