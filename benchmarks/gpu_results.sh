@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # One self-contained results call on the GPU machine (each call there starts on a bare machine, at most 10 minutes).
 #
-#   STAGE=pretrain PRESET=default bash benchmarks/gpu_results.sh   # #5: GEM3D and ManiGaussian pretraining + eval,
-#                                                                  #     the PerAct row of the view-shift table beside
 #   STAGE=policy   PRESET=default bash benchmarks/gpu_results.sh   # #7: the GEM3D row (teacher carried in runs/),
 #                                                                  #     then #3's collection benchmarks
-#   STAGE=all      PRESET=default bash benchmarks/gpu_results.sh   # both in one call (TABLES=0: pretraining only)
+#   STAGE=all      PRESET=default bash benchmarks/gpu_results.sh   # #5 and #7 in one call: GEM3D and ManiGaussian
+#                                                                  #     pretraining + eval, PerAct and GEM3D rows of
+#                                                                  #     the view-shift table (TABLES=0: #5 only)
 #
 # Knobs (environment): TASKS (view-shift tasks), STEPS / EPISODES (policy steps, evaluation episodes per task and
 # shift), PRETRAIN_ARGS (overrides for both pretraining runs), BUDGET (seconds the whole command may take).
@@ -18,7 +18,7 @@
 # Budget: every job has a timeout so that the whole command returns before the 600 s limit.
 set -u
 PRESET=${PRESET:-default}
-STAGE=${STAGE:-pretrain}
+STAGE=${STAGE:-all}
 BUDGET=${BUDGET:-570}
 OUT=${OUT:-/tmp/out}
 TASKS=${TASKS:-phone_on_base,meat_on_grill,turn_tap}
@@ -55,33 +55,7 @@ save_results() {
   true
 }
 
-if [ "$STAGE" = pretrain ]; then
-  # PerAct (no teacher) starts at once: front-view demonstrations, training, evaluation.
-  timeout $(( $(left) - 15 )) python -m experiments.table --preset "$PRESET" --name "viewshift_${PRESET}" \
-      --tasks "$TASKS" --methods peract "${extra[@]}" > "$LOG/table_peract.txt" 2>&1 &
-  TABLE=$!
-  # the pretraining data, once, for both methods
-  python - $PRETRAIN_ARGS > "$LOG/collect_pretrain.txt" 2>&1 <<EOF
-import sys
-from envs.rollout import enable_compilation_cache
-enable_compilation_cache()
-from experiments import configs
-from gem3d_jax import config as config_lib
-from gem3d_jax.pretrain import train
-train.ensure_data(config_lib.apply_overrides(configs.pretrain_preset("$PRESET"), sys.argv[1:]), progress=False)
-EOF
-  echo "collected pretraining data at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
-  timeout $(( $(left) - 10 )) python -m experiments.pretrain --preset "$PRESET" $PRETRAIN_ARGS > "$LOG/pretrain_gem3d.txt" 2>&1 &
-  G=$!
-  timeout $(( $(left) - 10 )) python -m experiments.pretrain --preset "$PRESET" --method manigaussian $PRETRAIN_ARGS \
-      > "$LOG/pretrain_manigaussian.txt" 2>&1 &
-  M=$!
-  wait $G; echo "gem3d pretrain rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
-  wait $M; echo "manigaussian pretrain rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
-  save_pretrain
-  wait $TABLE; echo "peract table rc=$? at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
-  save_results
-elif [ "$STAGE" = policy ]; then
+if [ "$STAGE" = policy ]; then
   # the GEM3D row, with the teacher trained by the pretrain call (carried into runs/pretrain_$PRESET)
   timeout $(( $(left) - 200 )) python -m experiments.table --preset "$PRESET" --name "viewshift_${PRESET}" \
       --tasks "$TASKS" --methods gem3d "${extra[@]}" > "$LOG/table_gem3d.txt" 2>&1
@@ -138,7 +112,7 @@ print(c.apply_overrides(configs.pretrain_preset('$PRESET'), sys.argv[1:]).collec
   cp -f results/viewshift_${PRESET}_gem3d.* "$OUT/results/" 2>/dev/null
   save_results
 else
-  echo "unknown STAGE=$STAGE (pretrain | policy | all)"; exit 2
+  echo "unknown STAGE=$STAGE (all | policy)"; exit 2
 fi
 echo "done at $(( $(date +%s) - T0 )) s" >> "$LOG/timeline.txt"
 cat "$LOG/timeline.txt"
