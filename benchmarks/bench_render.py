@@ -1,4 +1,4 @@
-"""Rendered views/s of the JAX ray caster (envs/render.py) against two peers measured in the same run.
+"""Rendered views/s of the JAX ray caster (envs/render/) against two peers measured in the same run.
 
 Workload: a tabletop scene of 34 geoms (table, legs, floor, a gripper, boxes, spheres, capsules,
 cylinders, ellipsoids, convex meshes, a tray) with free objects at a random pose per scene, 8 views

@@ -6,7 +6,7 @@ these scenes (coverage >= 50 %; max |diff| and PSNR between them), then times fo
 (gradient of the summed image w.r.t. every Gaussian parameter), median of many runs with device sync, for each
 of our backends (the tiled XLA path and the Pallas GPU kernel; the backend that actually ran is printed) and for
 gsplat when torch + gsplat are importable with CUDA. Prints a table with the ratios and the floor (FLOPs and
-bytes of the work, kernels.md section 3.3) and writes it as markdown to ``--out``.
+bytes of the work, docs/ARCHITECTURE.md §5.1) and writes it as markdown to ``--out``.
 
 GPU machine (H100; whole run < 6 min including compiles and gsplat's ~70 s CUDA build):
     python -m benchmarks.bench_splat --out benchmarks/splat_h100.md
@@ -28,7 +28,7 @@ import numpy as np
 REFERENCE_GSPLAT_MS = {  # fwd+bwd, one H100 (issue #4): (N, scenes) -> ms
     (16384, 1): 1.43, (16384, 8): 3.05, (65536, 1): 2.28, (65536, 8): 6.66,
 }
-H100_FP32_FLOPS = 60e12  # sustained non-tensor-core FP32 (kernels.md 3.3)
+H100_FP32_FLOPS = 60e12  # sustained non-tensor-core FP32 (docs/ARCHITECTURE.md §5.1)
 H100_BYTES_PER_S = 3.0e12  # device-to-device copy bandwidth measured on the GPU machine
 BACKGROUND = (0.1, 0.2, 0.3)
 T0 = time.perf_counter()
@@ -116,12 +116,12 @@ class Ours:
             self.resolved[b] = splat.resolve_backend(b, chunk=chunk, num_warps=args.num_warps)
         self.probe_error = None
         if "pallas" in args.backends and self.resolved["pallas"] != "pallas":
-            from gem3d_jax.splat import pallas_gpu
+            from gem3d_jax.splat import api
 
             if jax.default_backend() != "gpu":
                 self.probe_error = f"not a GPU (platform {jax.default_backend()!r})"
             else:
-                self.probe_error = pallas_gpu.probe(chunk=args.chunk_pallas, num_warps=args.num_warps)
+                self.probe_error = api.probe_pallas(chunk=args.chunk_pallas, num_warps=args.num_warps)
 
     def gaussians(self, sc):
         import jax.numpy as jnp
@@ -225,7 +225,7 @@ class GSplat:
 
 
 def floor_estimate(num_isects: int, scenes: int, views: int, n: int, res: int) -> dict:
-    """kernels.md 3.3: ~85 FLOP per (pixel, intersection) pair fwd+bwd without early stop; bytes: projection
+    """docs/ARCHITECTURE.md §5.1: ~85 FLOP per (pixel, intersection) pair fwd+bwd without early stop; bytes: projection
     150 B per Gaussian-view, key build + sort 80 B, raster fwd 40 B and bwd (per-intersection rows) 110 B per
     intersection, 20 B per pixel."""
     pairs = 256 * num_isects
@@ -388,7 +388,7 @@ def report(args, rows, checks, notes, device, gs_note, ours) -> str:
                 f"| {r['n']} | {r['s']} | {r.get('cover', float('nan')):.2f} | {r['isects']} | {label} | "
                 f"{o['fwd']:.3f} | {gf} | {rf} | {o['fb']:.3f} | {gb} | {rb} | {ref if ref else '-'} | "
                 f"{o['compile']:.1f} |")
-    lines += ["", "Floor (kernels.md 3.3; no early stop: every intersection against its tile's 256 pixels; "
+    lines += ["", "Floor (docs/ARCHITECTURE.md §5.1; no early stop: every intersection against its tile's 256 pixels; "
                   "~85 FLOP/pair fwd+bwd at 60 TFLOP/s FP32, bytes at 3 TB/s):", "",
               "| N | scenes | intersections | pixel-pairs | GFLOP | GB moved | FLOP time ms | memory time ms |",
               "|---|---|---|---|---|---|---|---|"]
@@ -397,7 +397,7 @@ def report(args, rows, checks, notes, device, gs_note, ours) -> str:
         lines.append(f"| {r['n']} | {r['s']} | {f['isects']} | {f['pairs']:.3g} | {f['gflop']:.1f} | "
                      f"{f['gbytes']:.2f} | {f['t_flop_ms']:.2f} | {f['t_mem_ms']:.2f} |")
     lines += ["", "Early termination (T < 1e-4) and alpha < 1/255 skips cut the pixel pairs actually evaluated, "
-                  "typically 2-5x (kernels.md), so the FLOP floor is an upper bound on the floor.", ""]
+                  "typically 2-5x (docs/ARCHITECTURE.md §5.1), so the FLOP floor is an upper bound on the floor.", ""]
     if checks:
         lines += ["Checks:", ""] + [f"- {c}" for c in checks] + [""]
     if notes:

@@ -6,14 +6,15 @@ precision, so no TF32). Outputs of ``forward_features`` (class + patch tokens af
 the native 518 px (37 x 37 grid) and at 224 px (position embeddings resampled, timm ``dynamic_img_size``).
 Prints the max |difference| per size and exits 1 if any exceeds 1e-4.
 
-Run on the GPU machine (its python has torch; timm may need to be carried as a wheel: it is pure Python):
+Run where one Python has both torch and JAX (timm is pure Python; a wheel of it is enough):
 
     python benchmarks/check_dinov2_timm.py
 
-Or in two steps where torch and JAX live in different environments:
+Or in two steps where torch and JAX live in different environments (TORCH_PYTHON: a Python with torch + timm;
+the project's Python with JAX; REF: any file path):
 
-    /tmp/tvenv/bin/python benchmarks/check_dinov2_timm.py --save-reference /tmp/ref.npz   # torch + timm only
-    /work/venv/bin/python benchmarks/check_dinov2_timm.py --check /tmp/ref.npz            # JAX only
+    $TORCH_PYTHON benchmarks/check_dinov2_timm.py --save-reference $REF   # torch + timm only
+    python benchmarks/check_dinov2_timm.py --check $REF                  # JAX only
 """
 
 from __future__ import annotations

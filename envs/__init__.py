@@ -9,7 +9,9 @@ the keyframe controller, tasks with scripted experts, keyframe extraction and on
 
 from __future__ import annotations
 
-from envs import cameras, workspace  # noqa: F401  (light modules, always available)
+import importlib
+
+from envs import workspace  # noqa: F401  (numpy only, always available)
 
 
 def load(name: str, config=None):
@@ -24,4 +26,6 @@ def __getattr__(attr):
         from envs import tasks
 
         return getattr(tasks, attr)
+    if attr == "cameras":  # imported on first use (it imports jax)
+        return importlib.import_module("envs.cameras")
     raise AttributeError(f"module 'envs' has no attribute {attr!r}")

@@ -1,17 +1,10 @@
-"""Camera rigs as data: intrinsics K (V,3,3) and extrinsics cam2world (V,4,4).
+"""The tabletop's camera rigs: the policy's front camera, its view-shifted copies, the pretraining ring and the
+held-out evaluation cameras, built and validated in numpy (docs/CONTRACTS.md §3-§4).
 
-Convention (used by every module of the project: the ray caster, the back-projection, the
-splatting kernel): OpenCV pinhole cameras, camera axes x right, y down, z forward (the viewing
-direction). ``cam2world`` maps homogeneous camera coordinates to world coordinates; its rotation
-columns are the camera's x, y, z axes in the world frame. Pixel (row i, column j) samples the
-continuous image point (u, v) = (j + 0.5, i + 0.5), so a camera of width W with a centred
-principal point has cx = W / 2. A camera point (x, y, z) projects to u = fx x / z + cx,
-v = fy y / z + cy. Depth is metric z-depth (distance along the camera's z axis), not ray length.
-
-A rig is a pytree, so a new rig (more cameras, shifted cameras, other intrinsics) needs no
-recompilation of anything that takes a rig of the same number of views. Rigs made by the
-constructors here are validated in numpy before anything is compiled; ``Rig.validate`` does the
-same for rigs built by hand.
+A rig is ``gem3d_jax.geometry.Rig(K (V,3,3), cam2world (V,4,4))`` (re-exported here with ``validate_rig`` and
+``validate_resolution``): OpenCV pinhole cameras, x right, y down, z forward, pixel (row i, column j) at the image
+point (j + 0.5, i + 0.5), depth = metric z-depth. Rigs made by the constructors here are validated before anything
+is compiled; ``Rig.validate`` does the same for rigs built by hand.
 """
 
 from __future__ import annotations
@@ -19,12 +12,18 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from envs import workspace
+from gem3d_jax.geometry.camera import Rig, validate_resolution, validate_rig
+
+__all__ = [
+    "Rig", "validate_rig", "validate_resolution", "intrinsics", "look_at", "make_rig", "ring_rig", "surround_rig",
+    "novel_rig", "front_eye", "shifted_front_pose", "front_rig", "shifted_front_rigs", "sample_shift_azimuths",
+    "view_directions", "min_angular_separation_deg", "named_rig", "RIGS", "SHIFT_LEVELS",
+    "MIN_NOVEL_SEPARATION_DEG",
+]
 
 # A supervision camera and an evaluation camera must be at least this far apart (angle between
 # their directions as seen from the look-at point), so that held-out views are really novel.
@@ -36,76 +35,6 @@ SHIFT_LEVELS = {
     "moderate": (0.0, 30.0),
     "large": (60.0, 90.0),
 }
-
-
-@struct.dataclass
-class Rig:
-    """V pinhole cameras. K: (V,3,3) intrinsics; cam2world: (V,4,4) OpenCV-convention poses."""
-
-    K: jax.Array
-    cam2world: jax.Array
-
-    @property
-    def num_views(self) -> int:
-        return self.K.shape[-3]
-
-    def world2cam(self) -> jax.Array:
-        """(V,4,4) inverse of cam2world (rigid inverse: R^T, -R^T t)."""
-        R = self.cam2world[..., :3, :3]
-        t = self.cam2world[..., :3, 3]
-        Rt = jnp.swapaxes(R, -1, -2)
-        top = jnp.concatenate([Rt, -(Rt @ t[..., None])], axis=-1)
-        bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], top.dtype), top.shape[:-2] + (1, 4))
-        return jnp.concatenate([top, bottom], axis=-2)
-
-    def __getitem__(self, idx) -> "Rig":
-        """Select views: ``rig[2]`` keeps a leading view axis of 1, ``rig[1:3]`` two views."""
-        if isinstance(idx, int):
-            idx = slice(idx, idx + 1) if idx != -1 else slice(-1, None)
-        return Rig(K=self.K[idx], cam2world=self.cam2world[idx])
-
-    @staticmethod
-    def concat(rigs: Sequence["Rig"]) -> "Rig":
-        return Rig(K=jnp.concatenate([r.K for r in rigs], 0), cam2world=jnp.concatenate([r.cam2world for r in rigs], 0))
-
-    def validate(self, atol: float = 1e-4) -> "Rig":
-        """Checks shapes, orthonormal right-handed rotations and positive focal lengths (numpy; raises ValueError)."""
-        validate_rig(np.asarray(self.K), np.asarray(self.cam2world), atol=atol)
-        return self
-
-
-def validate_rig(K: np.ndarray, cam2world: np.ndarray, atol: float = 1e-4) -> None:
-    """Raises ValueError naming the offending camera and value if the rig is not a valid pinhole rig."""
-    K = np.asarray(K)
-    cam2world = np.asarray(cam2world)
-    if K.ndim != 3 or K.shape[1:] != (3, 3):
-        raise ValueError(f"K must have shape (V, 3, 3), got {K.shape}")
-    if cam2world.ndim != 3 or cam2world.shape[1:] != (4, 4):
-        raise ValueError(f"cam2world must have shape (V, 4, 4), got {cam2world.shape}")
-    if K.shape[0] != cam2world.shape[0]:
-        raise ValueError(f"K has {K.shape[0]} views but cam2world has {cam2world.shape[0]}")
-    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(cam2world))):
-        raise ValueError("rig contains NaN or Inf")
-    for v in range(K.shape[0]):
-        fx, fy = K[v, 0, 0], K[v, 1, 1]
-        if not (fx > 0 and fy > 0):
-            raise ValueError(f"camera {v}: focal lengths must be positive, got fx={fx}, fy={fy}")
-        R = cam2world[v, :3, :3]
-        err = np.abs(R.T @ R - np.eye(3)).max()
-        if err > atol:
-            raise ValueError(f"camera {v}: cam2world rotation is not orthonormal (max |R^T R - I| = {err:.3g}): {R.tolist()}")
-        det = np.linalg.det(R)
-        if det < 0:
-            raise ValueError(f"camera {v}: cam2world rotation is a reflection (det = {det:.3f})")
-        if np.abs(cam2world[v, 3] - np.array([0, 0, 0, 1])).max() > atol:
-            raise ValueError(f"camera {v}: last row of cam2world must be [0, 0, 0, 1], got {cam2world[v, 3].tolist()}")
-
-
-def validate_resolution(height: int, width: int) -> None:
-    """Raises ValueError for a non-positive or non-integer image size."""
-    for name, val in (("height", height), ("width", width)):
-        if not isinstance(val, (int, np.integer)) or isinstance(val, bool) or val <= 0:
-            raise ValueError(f"image {name} must be a positive integer, got {val!r}")
 
 
 def intrinsics(fovy_deg: float, height: int, width: int) -> np.ndarray:
@@ -211,7 +140,7 @@ def front_eye() -> np.ndarray:
 
 def shifted_front_pose(azimuth_deg: float) -> np.ndarray:
     """(4,4) cam2world of the front camera rotated by ``azimuth_deg`` about the vertical axis through
-    ``workspace.ROBOT_BASE``, keeping its height and re-aimed at the workspace centre (DESIGN.md)."""
+    ``workspace.ROBOT_BASE``, keeping its height and re-aimed at the workspace centre (docs/CONTRACTS.md §4)."""
     base = np.asarray(workspace.ROBOT_BASE, np.float64)
     a = math.radians(azimuth_deg)
     Rz = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])

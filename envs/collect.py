@@ -10,7 +10,6 @@ episodes are counted, not saved. Files are written atomically (envs/episodes.py)
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import time
 

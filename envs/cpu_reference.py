@@ -1,7 +1,8 @@
 """The keyframe controller on CPU MuJoCo (``mujoco.mj_step``): a reference for the MJX controller.
 
-Same interpolation, speed bounds and phases as ``TabletopEnv.execute``, in numpy, on a ``mujoco.MjData`` of the
-same model, so tests can check that behaviour (e.g. friction-only grasps) does not depend on MJX.
+Same interpolation, speed bounds and phases as ``TabletopEnv.execute``, in numpy (float64, orientations through
+MuJoCo's own quaternion functions), on a ``mujoco.MjData`` of the same model, so tests can check that behaviour
+(e.g. friction-only grasps) does not depend on MJX.
 """
 
 from __future__ import annotations
@@ -14,16 +15,18 @@ import numpy as np
 from envs import scene as scene_lib
 
 
-def _slerp(q0, q1, t):
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    th = math.acos(min(1.0, d))
-    if math.sin(th) < 1e-5:
-        q = (1 - t) * q0 + t * q1
-    else:
-        q = (math.sin((1 - t) * th) * q0 + math.sin(t * th) * q1) / math.sin(th)
-    return q / np.linalg.norm(q)
+def _rotation_between(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector r (radians, the shorter way round) with q0 * exp(r) = q1 (MuJoCo's ``mju_subQuat``)."""
+    r = np.zeros(3)
+    mujoco.mju_subQuat(r, np.asarray(q1, np.float64), np.asarray(q0, np.float64))
+    return r
+
+
+def _along(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
+    """The orientation a fraction ``t`` of the way from q0 to q1 along the shorter arc (slerp), wxyz unit."""
+    q = np.array(q0, np.float64)
+    mujoco.mju_quatIntegrate(q, _rotation_between(q0, q1), float(t))
+    return q
 
 
 def make_data(env, qpos: np.ndarray) -> mujoco.MjData:
@@ -46,7 +49,7 @@ def step(env, d: mujoco.MjData, pos, quat, finger: float) -> None:
     for k in range(n):
         s = (k + 1) / n
         d.mocap_pos[0] = p0 + s * (np.asarray(pos) - p0)
-        d.mocap_quat[0] = _slerp(q0, np.asarray(quat, np.float64), s)
+        d.mocap_quat[0] = _along(q0, np.asarray(quat, np.float64), s)
         mujoco.mj_step(m, d)
 
 
@@ -57,7 +60,7 @@ def execute(env, d: mujoco.MjData, pos, quat, gripper_open: bool) -> None:
     q1 = np.asarray(quat, np.float64)
     q1 = q1 / np.linalg.norm(q1)
     dist = np.linalg.norm(p1 - p0)
-    ang = 2 * math.acos(min(1.0, abs(float(np.dot(q0, q1)))))
+    ang = float(np.linalg.norm(_rotation_between(q0, q1)))
     need = math.ceil(max(dist / cfg.max_lin_speed, ang / cfg.max_ang_speed) / cfg.ctrl_dt - 1e-6)
     n_move = min(need, cfg.max_move_frames)
     n_path = max(need, 1)
@@ -65,7 +68,7 @@ def execute(env, d: mujoco.MjData, pos, quat, gripper_open: bool) -> None:
     f_new, f_old = (1.0 if gripper_open else 0.0), (1.0 if was_open else 0.0)
     for t in range(cfg.frames_per_keyframe):
         s = min(t + 1, n_move) / n_path
-        step(env, d, p0 + s * (p1 - p0), _slerp(q0, q1, s), f_new if t + 1 > n_move else f_old)
+        step(env, d, p0 + s * (p1 - p0), _along(q0, q1, s), f_new if t + 1 > n_move else f_old)
 
 
 def hold(env, d: mujoco.MjData, frames: int) -> None:

@@ -36,7 +36,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from envs.cameras import Rig, validate_resolution, validate_rig  # noqa: E402
+from gem3d_jax.geometry.camera import Rig, validate_resolution, validate_rig  # noqa: E402
 
 
 class GLObs(NamedTuple):
@@ -176,3 +176,21 @@ def render_gl(model: mujoco.MjModel, data: mujoco.MjData, rig: Rig, height: int,
     """One-shot helper: GLRenderer(model, height, width).render(data, rig), closing the context."""
     with GLRenderer(model, height, width) as r:
         return r.render(data, rig)
+
+
+# Errors that mean "no OpenGL context can be made here" (no EGL device or driver, no GL library): mujoco's EGL
+# backend raises ImportError / RuntimeError with "EGL" in the message, MuJoCo itself a FatalError from gladLoadGL.
+_NO_GL_ERRORS = (ImportError, RuntimeError, mujoco.FatalError)
+
+
+def gl_unavailable() -> str | None:
+    """Why MuJoCo's OpenGL renderer cannot run in this process (the error creating a 4 x 4 context for a one-sphere
+    model), or None when it can. Only context-creation errors that name (E)GL count; any other error propagates."""
+    model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom type="sphere" size="0.1"/></worldbody></mujoco>')
+    try:
+        GLRenderer(model, 4, 4).close()
+    except _NO_GL_ERRORS as e:
+        if "GL" not in str(e):
+            raise
+        return f"{type(e).__name__}: {e}"
+    return None

@@ -8,7 +8,6 @@ across processes (``enable_compilation_cache``).
 
 from __future__ import annotations
 
-import functools
 import os
 from typing import Callable
 

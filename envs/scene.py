@@ -30,7 +30,6 @@ import dataclasses
 import io
 import itertools
 import textwrap
-from typing import Iterable, Sequence
 
 import mujoco
 import numpy as np
@@ -236,11 +235,18 @@ def prism_vertices(radius: float, half_height: float, sides: int = 12) -> np.nda
 
 @dataclasses.dataclass
 class SceneBuilder:
-    """Accumulates MJCF fragments; ``build()`` returns a checked ``mujoco.MjModel``."""
+    """Accumulates MJCF fragments; ``build()`` returns a checked ``mujoco.MjModel``.
+
+    impratio: MuJoCo's friction-to-normal impedance ratio (``<option impratio>``; MuJoCo's default 1 is left out of
+    the MJCF). custom_numerics: ``<custom><numeric name data/></custom>`` entries, e.g. MJX-JAX's contact budget
+    ``max_contact_points`` / ``max_geom_pairs`` (``envs.tasks.base.TaskEnv``).
+    """
 
     timestep: float = 0.005
     iterations: int = 4
     ls_iterations: int = 8
+    impratio: float = 1.0
+    custom_numerics: dict[str, int] = dataclasses.field(default_factory=dict)
     bodies: list[str] = dataclasses.field(default_factory=list)
     assets: list[str] = dataclasses.field(default_factory=list)
     equalities: list[str] = dataclasses.field(default_factory=list)
@@ -261,13 +267,16 @@ class SceneBuilder:
 
     def xml(self) -> str:
         out = io.StringIO()
+        impratio = "" if self.impratio == 1.0 else f' impratio="{self.impratio:g}"'
+        custom = "".join(f'<numeric name="{k}" data="{int(v)}"/>' for k, v in self.custom_numerics.items())
+        custom = f"  <custom>{custom}</custom>\n" if custom else ""
         hx, hy = workspace.TABLE_HALF_EXTENTS
         th = workspace.TABLE_THICKNESS
         out.write(
             f"""<mujoco model="tabletop">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{self.timestep}" iterations="{self.iterations}" ls_iterations="{self.ls_iterations}"
-          integrator="implicitfast" cone="pyramidal">
+          integrator="implicitfast" cone="pyramidal"{impratio}>
     <flag eulerdamp="disable"/>
   </option>
   <visual>
@@ -303,7 +312,7 @@ class SceneBuilder:
     <position name="finger_right" joint="finger_right" kp="{FINGER_KP}" kv="{FINGER_KV}" ctrlrange="0 {FINGER_TRAVEL}" forcerange="-{FINGER_FORCE} {FINGER_FORCE}"/>
     {chr(10).join('    ' + a for a in self.actuators).strip()}
   </actuator>
-</mujoco>
+{custom}</mujoco>
 """
         )
         return out.getvalue()

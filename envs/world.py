@@ -4,7 +4,7 @@ Everything here is written for *one* scene and made batched with ``jax.vmap`` (`
 Physics is MJX's pure-JAX backend. Time is counted in control frames of ``ctrl_dt`` (20 Hz by default);
 each frame runs ``ctrl_dt / sim_dt`` physics substeps.
 
-Acting (DESIGN.md): ``step(state, ControlAction)`` sets the mocap target and the finger command for one
+Acting (docs/CONTRACTS.md §5): ``step(state, ControlAction)`` sets the mocap target and the finger command for one
 control frame. ``execute(state, KeyframeAction)`` is the controller, the only way a policy acts: one
 jit-able macro step of a fixed number of frames (``frames_per_keyframe``) that
 
@@ -31,7 +31,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
-import math
 from typing import Any, Callable
 
 import jax
@@ -44,6 +43,7 @@ with contextlib.redirect_stdout(io.StringIO()):  # mujoco.mjx prints a note when
     from mujoco import mjx
 
 from envs import scene as scene_lib
+from gem3d_jax.geometry.quaternion import quat_angle_between, quat_canonical, quat_slerp
 
 # PerAct's keyframe "stopped" threshold is on joint velocities; ours is on the gripper's 8 dofs
 # (hand linear m/s, angular rad/s, finger m/s). Moves run at >= 0.3 m/s or >= 1.5 rad/s, so only the
@@ -95,8 +95,7 @@ class KeyframeAction:
     @staticmethod
     def create(pos, quat, gripper_open, ignore_collisions=False) -> "KeyframeAction":
         quat = jnp.asarray(quat, jnp.float32)
-        quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
-        quat = jnp.where(quat[..., :1] < 0, -quat, quat)
+        quat = quat_canonical(quat / jnp.linalg.norm(quat, axis=-1, keepdims=True))
         return KeyframeAction(
             pos=jnp.asarray(pos, jnp.float32),
             quat=quat,
@@ -140,41 +139,6 @@ class Dense:
     gripper_open: jax.Array  # (T,) bool: finger command
     ignore_collisions: jax.Array  # (T,) bool: flag of the action being executed
     valid: jax.Array  # (T,) bool
-
-
-def quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Hamilton product of wxyz quaternions."""
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return jnp.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        -1,
-    )
-
-
-def quat_angle(q0: jax.Array, q1: jax.Array) -> jax.Array:
-    """Rotation angle (rad, in [0, pi]) between two unit quaternions."""
-    d = jnp.clip(jnp.abs(jnp.sum(q0 * q1, -1)), 0.0, 1.0)
-    return 2.0 * jnp.arccos(d)
-
-
-def slerp(q0: jax.Array, q1: jax.Array, t: jax.Array) -> jax.Array:
-    """Shortest-path spherical interpolation of wxyz quaternions, t in [0, 1]."""
-    d = jnp.sum(q0 * q1, -1, keepdims=True)
-    q1 = jnp.where(d < 0, -q1, q1)
-    d = jnp.abs(d)
-    theta = jnp.arccos(jnp.clip(d, -1.0, 1.0))
-    s = jnp.sin(theta)
-    small = s < 1e-5
-    w0 = jnp.where(small, 1.0 - t, jnp.sin((1.0 - t) * theta) / jnp.where(small, 1.0, s))
-    w1 = jnp.where(small, t, jnp.sin(t * theta) / jnp.where(small, 1.0, s))
-    q = w0 * q0 + w1 * q1
-    return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
 
 
 class TabletopEnv:
@@ -289,7 +253,7 @@ class TabletopEnv:
         def body(d, k):
             s = (k + 1).astype(jnp.float32) / n
             d = d.replace(
-                mocap_pos=(p0 + s * (action.pos - p0))[None], mocap_quat=slerp(q0, action.quat, s)[None]
+                mocap_pos=(p0 + s * (action.pos - p0))[None], mocap_quat=quat_slerp(q0, action.quat, s)[None]
             )
             return mjx.step(self.mjx_model, d), None
 
@@ -304,7 +268,7 @@ class TabletopEnv:
     def tcp_pose(self, state: State) -> tuple[jax.Array, jax.Array]:
         """Actual TCP (hand body) position (3,) and wxyz quaternion (4,), w >= 0."""
         q = state.data.xquat[self.hand_body]
-        return state.data.xpos[self.hand_body], jnp.where(q[:1] < 0, -q, q)
+        return state.data.xpos[self.hand_body], quat_canonical(q)
 
     def execute(self, state: State, action: KeyframeAction) -> tuple[State, Dense]:
         """Run one keyframe action as a fixed-length macro step (see module docstring)."""
@@ -315,7 +279,7 @@ class TabletopEnv:
         q1 = action.quat.astype(jnp.float32)
         q1 = q1 / jnp.linalg.norm(q1)
         dist = jnp.linalg.norm(p1 - p0)
-        ang = quat_angle(q0, q1)
+        ang = quat_angle_between(q0, q1)
         duration = jnp.maximum(dist / cfg.max_lin_speed, ang / cfg.max_ang_speed)
         n_move_needed = jnp.ceil(duration / cfg.ctrl_dt - 1e-6)
         n_move = jnp.minimum(n_move_needed, cfg.max_move_frames).astype(jnp.int32)
@@ -332,7 +296,7 @@ class TabletopEnv:
             t1 = (t + 1).astype(jnp.float32)
             s = jnp.minimum(t1, n_move.astype(jnp.float32)) / n_path
             pos = p0 + s * (p1 - p0)
-            quat = slerp(q0, q1, s)
+            quat = quat_slerp(q0, q1, s)
             finger = jnp.where(t + 1 > n_move, finger_new, finger_old)
             st = self.step(st, ControlAction(pos=pos, quat=quat, finger=finger))
             d = st.data

@@ -1,6 +1,6 @@
 """Run configs and presets: ``tiny`` (CPU, minutes; tests and the README's default run), ``default`` (one GPU,
 minutes: one <10-minute GPU command collects, pretrains, trains two methods and evaluates) and ``paper`` (the
-paper's hyperparameters, lineage.md §1.2-§1.3).
+paper's hyperparameters, docs/PAPER.md §1.2-§1.3).
 
 Every field can be set from the command line: ``--train.steps 500 --model.extractor.D 48``.
 """
@@ -128,7 +128,7 @@ def _tiny_gem3d(D: int) -> GEM3DConfig:
     )
 
 
-TINY_D = 32  # 2 cm voxels: the oracle agent keeps the experts' success at this resolution (tests/test_oracle.py)
+TINY_D = 32  # 2 cm voxels: the oracle agent keeps the experts' success at this resolution (tests/test_evaluation.py::test_oracle_keeps_expert_success)
 
 
 def pretrain_preset(name: str) -> PretrainRun:

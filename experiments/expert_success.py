@@ -40,7 +40,7 @@ def run_scene(names, episodes: int, batch: int, seed: int, random_episodes: int 
     import numpy as np
 
     from envs import rollout, tasks
-    from envs.tasks import common as C
+    from envs.tasks.expert import random_keyframes
 
     envs_ = [tasks.load(n) for n in names]
     jit_ex = rollout.compiled(envs_[0], "execute")
@@ -86,7 +86,7 @@ def run_scene(names, episodes: int, batch: int, seed: int, random_episodes: int 
                 ids = np.arange(bi * batch, (bi + 1) * batch)
                 keys = jax.vmap(lambda i: jax.random.fold_in(rkey, i))(jnp.asarray(ids))
                 s = reset(keys, jnp.asarray(ids % V, jnp.int32))
-                kfs = jax.vmap(lambda k: C.random_keyframes(jax.random.fold_in(k, 1), RANDOM_KEYFRAMES))(keys)
+                kfs = jax.vmap(lambda k: random_keyframes(jax.random.fold_in(k, 1), RANDOM_KEYFRAMES))(keys)
                 for k in range(RANDOM_KEYFRAMES):
                     s, _ = ex(s, jax.tree.map(lambda x: x[:, k], kfs))
                 ok = np.asarray(succ_fn(s))[: max(0, min(batch, random_episodes - bi * batch))]
@@ -180,7 +180,7 @@ def write_outputs(out: str, rows: list[dict], base: dict | None, command: str, d
         f"- device: {device}",
         f"- wall time: {wall_s:.0f} s (compile included)",
         "- episode i of a task: variation i % num_variations, key fold_in(fold_in(key(seed), task index), i)",
-        f"- random keyframes: episodes of {RANDOM_KEYFRAMES} random keyframes (envs.tasks.common.random_keyframes), "
+        f"- random keyframes: episodes of {RANDOM_KEYFRAMES} random keyframes (envs.tasks.expert.random_keyframes), "
         "the negative baseline",
         "",
         "| task | scene | success | rate | worst variation | per variation | keyframes | execute compile (s) "

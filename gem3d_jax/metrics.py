@@ -8,8 +8,10 @@ use_sample_covariance=False, data_range=L, channel_axis=-1)`` (tests/test_metric
 The filter is a sum of shifted slices (no conv / matmul, hence no TF32 rounding on GPU), and the second moments
 are computed on mean-centred images (shift-invariant, exact) to avoid float32 cancellation in E[x^2] - E[x]^2.
 
-These are the evaluation metrics (issue 5 item 11); a 'same'-padded D-SSIM training loss, if one is wanted,
-is a different function.
+This is the project's one implementation of PSNR and SSIM: the pretraining losses log them and the evaluation
+reports them through these functions. Masks (``mask``): None, (...,) per image or (..., H, W) per pixel (bool);
+masked statistics are means over the valid pixels and channels. A 'same'-padded D-SSIM training loss, if one is
+wanted, is a different function.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["mse", "psnr", "ssim", "gaussian_window"]
+__all__ = ["mse", "psnr", "mean_psnr", "ssim", "gaussian_window"]
 
 
 def _pair(a, b):
@@ -31,16 +33,54 @@ def _pair(a, b):
     return a.astype(dtype), b.astype(dtype)
 
 
-def mse(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Per-image mean squared error over (H, W, C): (..., H, W, C) x2 -> (...)."""
+def _pixel_weights(shape, mask) -> jax.Array:
+    """(..., H, W, 1) float32 weights of images of shape (..., H, W, C) from a (...,) image or (..., H, W) pixel mask."""
+    m = jnp.asarray(mask).astype(jnp.float32)
+    while m.ndim < len(shape) - 1:
+        m = m[..., None]
+    return jnp.broadcast_to(m, shape[:-1])[..., None]
+
+
+def _masked_sq_err(a, b, mask):
+    """(summed squared error, number of valid entries) per image, both (...)."""
+    m = _pixel_weights(a.shape, mask)
+    se = jnp.sum((a - b) ** 2 * m, axis=(-3, -2, -1))
+    cnt = jnp.sum(jnp.broadcast_to(m, a.shape), axis=(-3, -2, -1))
+    return se, cnt
+
+
+def mse(a: jax.Array, b: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """Per-image mean squared error over (H, W, C): (..., H, W, C) x2 -> (...). With ``mask``, the mean over the
+    valid pixels (and all channels); an image without a valid pixel gets 0."""
     a, b = _pair(a, b)
-    return jnp.mean((a - b) ** 2, axis=(-3, -2, -1))
+    if mask is None:
+        return jnp.mean((a - b) ** 2, axis=(-3, -2, -1))
+    se, cnt = _masked_sq_err(a, b, mask)
+    return se / jnp.maximum(cnt, 1.0)
 
 
-def psnr(a: jax.Array, b: jax.Array, max_val: float = 1.0) -> jax.Array:
-    """Per-image PSNR in dB, 10 log10(max_val^2 / MSE): (..., H, W, C) x2 -> (...). +inf for identical images."""
-    err = mse(a, b)
-    return 10.0 * jnp.log10(jnp.asarray(max_val, err.dtype) ** 2 / err)
+def psnr(a: jax.Array, b: jax.Array, max_val: float = 1.0, *, mask: jax.Array | None = None,
+         min_mse: float = 0.0) -> jax.Array:
+    """Per-image PSNR in dB, -10 log10(max(MSE, min_mse) / max_val^2): (..., H, W, C) x2 -> (...).
+
+    +inf for identical images unless ``min_mse`` > 0 (then at most -10 log10(min_mse / max_val^2)). ``mask`` as in
+    ``mse``."""
+    err = mse(a, b, mask)
+    if min_mse > 0:
+        err = jnp.maximum(err, min_mse)
+    return -10.0 * jnp.log10(err / jnp.asarray(max_val, err.dtype) ** 2)
+
+
+def mean_psnr(a: jax.Array, b: jax.Array, mask: jax.Array | None = None, max_val: float = 1.0,
+              min_mse: float = 1e-10) -> jax.Array:
+    """() mean PSNR (dB) over the images of (..., H, W, C) x2 that have a valid pixel (``mask`` as in ``mse``);
+    MSE floored at ``min_mse`` (identical images give 100 dB at the default), 0 if no image has a valid pixel."""
+    a, b = _pair(a, b)
+    per = psnr(a, b, max_val, mask=mask, min_mse=min_mse)
+    if mask is None:
+        return jnp.mean(per)
+    img_ok = _masked_sq_err(a, b, mask)[1] > 0
+    return jnp.sum(jnp.where(img_ok, per, 0.0)) / jnp.maximum(jnp.sum(img_ok), 1)
 
 
 def gaussian_window(filter_size: int = 11, sigma: float = 1.5) -> np.ndarray:

@@ -253,7 +253,7 @@ def sharded_render(render_fn: Callable, mesh: Mesh) -> Callable:
     import dataclasses
     import types
 
-    from envs.cameras import Rig
+    from gem3d_jax.geometry.camera import Rig
 
     n = int(mesh.devices.size)
     dat = P(DATA_AXIS)

@@ -120,6 +120,30 @@ def test_in_bounds_closed_box_and_bad_bounds():
         G.in_bounds(pts, np.array([[0, 0, 1.0], [1, 1, 1.0]]))
     with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
         G.in_bounds(pts, np.zeros(6))
+    np.testing.assert_array_equal(np.asarray(G.in_bounds(pts, G.Bounds.of(b))), np.asarray(_inb(pts, b)))
+
+
+def test_bounds_type_converts_and_validates():
+    """The one box type: 6 numbers <-> (2, 3) [min; max], both validated; the workspace box is one of them."""
+    flat = (-0.32, -0.32, -0.04, 0.32, 0.32, 0.60)
+    box = G.Bounds.of(flat)
+    assert box.flat == flat and box.lo == flat[:3] and box.hi == flat[3:]
+    arr = box.array()
+    assert arr.dtype == np.float32 and arr.shape == (2, 3)
+    np.testing.assert_array_equal(arr, BOUNDS)
+    np.testing.assert_array_equal(G.bounds_array(flat), BOUNDS)
+    np.testing.assert_array_equal(G.bounds_array(arr), BOUNDS)
+    np.testing.assert_array_equal(G.Bounds.of(arr).array(), arr)  # float32 values survive the round trip
+    assert G.Bounds.of(box) is box and G.Bounds.of(list(flat)) == box
+    assert G.flat_bounds(arr) == tuple(float(v) for v in arr.reshape(-1))
+    np.testing.assert_allclose(box.extent, [0.64, 0.64, 0.64], atol=1e-12)
+    assert workspace.SCENE_BOX == box
+    with pytest.raises(ValueError, match="axis 1"):
+        G.Bounds.of((0, 1, 0, 1, 1, 1))
+    with pytest.raises(ValueError, match="finite"):
+        G.bounds_array((0, 0, 0, np.inf, 1, 1))
+    with pytest.raises(ValueError, match="6 numbers"):
+        G.flat_bounds(np.zeros(5))
 
 
 # ----------------------------------------------------------------------------------------------------------- FPS

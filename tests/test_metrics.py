@@ -73,3 +73,23 @@ def test_metrics_bad_input():
         metrics.psnr(x, x[:4])
     with pytest.raises(ValueError, match=r"\(\.\.\., H, W, C\)"):
         metrics.psnr(x[0], x[0])
+
+
+def test_masked_psnr_and_mean_psnr():
+    """Masked PSNR is the PSNR of the valid pixels only; ``mean_psnr`` averages the images that have one."""
+    pairs = _pairs()[:3]
+    a = np.stack([p[0] for p in pairs])
+    b = np.stack([p[1] for p in pairs])
+    mask = np.zeros(a.shape[:3], bool)
+    mask[0, :20] = True  # image 0: top half only
+    mask[1] = True  # image 1: everything; image 2: nothing
+    got = np.asarray(metrics.psnr(a, b, mask=mask, min_mse=1e-10))
+    ref0 = peak_signal_noise_ratio(a[0, :20].astype(np.float64), b[0, :20].astype(np.float64), data_range=1.0)
+    ref1 = peak_signal_noise_ratio(a[1].astype(np.float64), b[1].astype(np.float64), data_range=1.0)
+    np.testing.assert_allclose(got[:2], [ref0, ref1], rtol=1e-5)
+    assert got[2] == pytest.approx(100.0)  # no valid pixel: MSE 0, floored at 1e-10
+    np.testing.assert_allclose(float(metrics.mean_psnr(a, b, mask)), (ref0 + ref1) / 2, rtol=1e-5)
+    per_image = np.asarray([True, False, True])  # an image mask keeps whole images
+    full = [peak_signal_noise_ratio(a[i].astype(np.float64), b[i].astype(np.float64), data_range=1.0) for i in (0, 2)]
+    np.testing.assert_allclose(float(metrics.mean_psnr(a, b, per_image)), np.mean(full), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(metrics.mse(a, b, mask))[2], 0.0)

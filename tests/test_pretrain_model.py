@@ -20,6 +20,7 @@ from flax import nnx
 
 from envs import cameras
 from gem3d_jax import geometry as geo
+from gem3d_jax.metrics import mean_psnr, ssim
 from gem3d_jax.pretrain import (
     GEM3D,
     BaselineConfig,
@@ -34,11 +35,9 @@ from gem3d_jax.pretrain import (
     mse,
     pick_one_view,
     pretrain_loss,
-    psnr,
     render_enabled,
     repeats_at,
     select_views,
-    ssim,
     supervision_view_mask,
     validate_batch,
     vmap_render,
@@ -251,7 +250,7 @@ def test_chamfer_loss_zero_for_identical_clouds_and_metrics():
     a = jnp.asarray(rng.random((3, 16, 16, 3)), jnp.float32)
     np.testing.assert_allclose(np.asarray(cjit(ssim)(a, a)), 1.0, rtol=1e-5)
     b = jnp.clip(a + 0.1, 0, 1)
-    np.testing.assert_allclose(float(cjit(psnr)(a, a + 0.1)), 20.0, rtol=1e-4)  # MSE 0.01 -> 20 dB
+    np.testing.assert_allclose(float(cjit(mean_psnr)(a, a + 0.1)), 20.0, rtol=1e-4)  # MSE 0.01 -> 20 dB
     assert float(cjit(mse)(a, b)) > 0
 
 

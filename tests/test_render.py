@@ -1,10 +1,11 @@
-"""The JAX ray caster (envs/render.py) against MuJoCo's own OpenGL renderer (envs/gl_reference.py).
+"""The JAX ray caster (envs/render/) against MuJoCo's own OpenGL renderer (envs/gl_reference.py).
 
 One test scene holds every supported geom type (finite and infinite plane, box, sphere, capsule,
 cylinder, ellipsoid, two convex meshes), some on free joints at random poses, a directional light, an
 attenuated spot light and the headlight, specular off. It is rendered through ring and front rig
 cameras plus cameras off the rigs (random look-at poses, one rolled, one with an off-centre principal
-point) by both renderers; the ISSUE-2 thresholds are asserted on the result.
+point) by both renderers; the acceptance thresholds of the renderer are asserted on the result. The comparisons skip only where no
+OpenGL context can be made (``gl_reference.gl_unavailable``); the tests of our renderer alone never need one.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from scipy.spatial import ConvexHull  # noqa: E402
 
-from envs import cameras  # noqa: E402
+from envs import cameras, gl_reference  # noqa: E402
 from envs.cameras import Rig  # noqa: E402
 from envs.render import RayCaster  # noqa: E402
 
@@ -132,18 +133,30 @@ def caster(scene):
 
 
 @pytest.fixture(scope="module")
-def renders(scene, caster):
-    from envs.gl_reference import GLRenderer
-
-    m, d = scene
+def ours(scene, caster):
+    """(rig, (rgb, depth, seg)) of our renderer on the test scene: no OpenGL involved."""
+    _, d = scene
     rig = make_rig()
-    ours = caster.render(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat), rig, H, W)
-    try:
-        with GLRenderer(m, H, W) as r:
-            gl = r.render(d, rig)
-    except Exception as e:  # pragma: no cover - no EGL on this machine
-        pytest.skip(f"MuJoCo's OpenGL renderer is unavailable: {e}")
-    return rig, tuple(np.asarray(x) for x in ours), gl
+    out = caster.render(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat), rig, H, W)
+    return rig, tuple(np.asarray(x) for x in out)
+
+
+@pytest.fixture(scope="module")
+def gl():
+    """Skips the OpenGL comparisons where no EGL / OpenGL context can be made; anything else fails them."""
+    why = gl_reference.gl_unavailable()
+    if why is not None:  # pragma: no cover - depends on the machine
+        pytest.skip(f"MuJoCo's OpenGL renderer is unavailable (no EGL): {why}")
+
+
+@pytest.fixture(scope="module")
+def renders(scene, ours, gl):
+    """(rig, ours, MuJoCo's GL render) of the test scene."""
+    m, d = scene
+    rig, out = ours
+    with gl_reference.GLRenderer(m, H, W) as r:
+        ref = r.render(d, rig)
+    return rig, out, ref
 
 
 def _surface_distance(m: mujoco.MjModel, d: mujoco.MjData, gid: int, pts: np.ndarray) -> np.ndarray:
@@ -204,9 +217,9 @@ def test_every_geom_type_is_seen_and_matches(scene, renders):
         assert not np.any(seg == gid) and not np.any(gl.seg == gid)
 
 
-def test_backprojected_points_lie_on_their_geoms(scene, renders):
+def test_backprojected_points_lie_on_their_geoms(scene, ours):
     m, d = scene
-    rig, (_, depth, seg), _ = renders
+    rig, (_, depth, seg) = ours
     K, c2w = np.asarray(rig.K, np.float64), np.asarray(rig.cam2world, np.float64)
     jj, ii = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
     worst = 0.0
@@ -317,10 +330,8 @@ def test_unsupported_geoms_and_lights_raise_at_construction():
                      '<hfield name="h" nrow="3" ncol="3" size="1 1 0.1 0.1"/>'))
 
 
-def test_specular_blinn_phong_matches_opengl():
+def test_specular_blinn_phong_matches_opengl(gl):
     """Specular on (materials, headlight and lights): GL's Blinn-Phong with a local viewer is reproduced too."""
-    from envs.gl_reference import GLRenderer
-
     xml = scene_xml().replace('specular="0 0 0"', 'specular="0.3 0.3 0.3"').replace(
         'specular="0"', 'specular="0.5" shininess="0.3"')
     m = mujoco.MjModel.from_xml_string(xml)
@@ -329,22 +340,39 @@ def test_specular_blinn_phong_matches_opengl():
     mujoco.mj_forward(m, d)
     rig = cameras.Rig.concat([cameras.ring_rig(2, 48, 48, radius=0.7), cameras.front_rig(48, 48)])
     rgb, _, seg = map(np.asarray, RayCaster(m).render(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat), rig, 48, 48))
-    try:
-        with GLRenderer(m, 48, 48) as r:
-            gl = r.render(d, rig)
-    except Exception as e:  # pragma: no cover - no EGL on this machine
-        pytest.skip(f"MuJoCo's OpenGL renderer is unavailable: {e}")
-    same = (seg == gl.seg) & (seg >= 0)
+    with gl_reference.GLRenderer(m, 48, 48) as r:
+        ref = r.render(d, rig)
+    same = (seg == ref.seg) & (seg >= 0)
     assert same.mean() > 0.9
-    assert np.abs(rgb - gl.rgb)[same].mean() <= 3.0 / 255.0
+    assert np.abs(rgb - ref.rgb)[same].mean() <= 3.0 / 255.0
 
 
-def test_single_view_rig_equals_its_view_in_a_larger_rig(scene, caster, renders):
+def test_single_view_rig_equals_its_view_in_a_larger_rig(scene, caster, ours):
     """A one-view rig (the policy's front camera) takes its own code path (row blocks); same pixels."""
     _, d = scene
-    rig, (rgb, depth, seg), _ = renders
+    rig, (rgb, depth, seg) = ours
     one = caster.render(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat), rig[4], H, W)  # view 4 = front
     # Separately compiled programs may round differently: allow a depth-key bucket (~1e-5 relative).
     assert np.mean(np.asarray(one.seg[0]) == seg[4]) > 0.999
     np.testing.assert_allclose(np.asarray(one.depth[0]), depth[4], rtol=1e-4)
     assert np.abs(np.asarray(one.rgb[0]) - rgb[4]).mean() < 1e-4
+
+
+def test_gl_probe_skips_only_for_missing_egl(monkeypatch):
+    """``gl_unavailable`` turns only (E)GL context errors into a reason to skip; any other error propagates."""
+
+    def fails_with(err):
+        def ctor(*a, **k):
+            raise err
+        return ctor
+
+    monkeypatch.setattr(gl_reference, "GLRenderer", fails_with(ImportError("Cannot initialize a EGL device display")))
+    assert "EGL" in gl_reference.gl_unavailable()
+    monkeypatch.setattr(gl_reference, "GLRenderer", fails_with(mujoco.FatalError("gladLoadGL error")))
+    assert "gladLoadGL" in gl_reference.gl_unavailable()
+    monkeypatch.setattr(gl_reference, "GLRenderer", fails_with(RuntimeError("index 3 out of range")))
+    with pytest.raises(RuntimeError, match="out of range"):
+        gl_reference.gl_unavailable()
+    monkeypatch.setattr(gl_reference, "GLRenderer", fails_with(ValueError("bad rig")))
+    with pytest.raises(ValueError, match="bad rig"):
+        gl_reference.gl_unavailable()

@@ -1,4 +1,4 @@
-"""gem3d_jax.geometry.se3 against scipy's Rotation, plus the augmentation round trips."""
+"""gem3d_jax.geometry.quaternion and se3 against scipy's Rotation, plus the augmentation round trips."""
 
 from __future__ import annotations
 
@@ -120,6 +120,19 @@ def test_slerp_matches_scipy():
     q = _wxyz(r0).astype(np.float32)
     _same_rot(np.asarray(_slerp(q, -q, np.full(16, 0.3, np.float32))), q)
     _same_rot(np.asarray(_slerp(q, _wxyz(r1), np.ones(16, np.float32))), _wxyz(r1))
+
+
+def test_yaw_of_quaternions_and_top_down_orientations():
+    a = np.array([0.0, 0.3, -1.2, 3.0, -3.0], np.float32)
+    np.testing.assert_allclose(np.asarray(G.quat_yaw(_yawq(a))), a, atol=1e-6)
+    td = np.asarray(G.top_down_quat(a))
+    assert np.all(td[:, 0] >= 0)
+    R = Rotation.from_quat(_xyzw(td))
+    np.testing.assert_allclose(R.apply([0.0, 0.0, 1.0]), np.tile([0.0, 0.0, -1.0], (5, 1)), atol=1e-6)  # z down
+    x = R.apply([1.0, 0.0, 0.0])  # x axis in the table plane at heading a
+    np.testing.assert_allclose(x, np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], -1), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(G.quat_yaw(td)), a, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(G.top_down_quat(0.0)), [0.0, 1.0, 0.0, 0.0], atol=1e-7)
 
 
 def test_yaw_matrix_and_transforms():

@@ -8,8 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.cameras import Rig, ring_rig
+from envs.cameras import ring_rig
 from gem3d_jax import splat
+from gem3d_jax.geometry import Rig
 from gem3d_jax.splat import api, pallas_gpu
 from gem3d_jax.splat.projection import sh_to_rgb
 from gem3d_jax.splat.types import SH_C0, SH_C1, Gaussians
@@ -300,10 +301,15 @@ def test_vmap_and_native_batch_equal_python_loop(batch):
 def test_no_recompilation_for_same_shapes(batch):
     vg, traces = batch["vg"], batch["traces"]
     vg(batch["scenes"][0], batch["rigs"][0], "tiled", False)
-    outer, inner = len(traces), api.TRACE_COUNT
+    outer = len(traces)
+    # the renderer's own jitted core, called eagerly: one cache entry per static configuration
+    one = lambda g, r: splat.render(g, r, BHW, BHW, BG, backend="tiled", tile_capacity=BCAP)  # noqa: E731
+    jax.block_until_ready(one(batch["scenes"][0], batch["rigs"][0]))
+    inner = api._render_batch._cache_size()
     for g, r in zip(batch["scenes"], batch["rigs"]):  # new Gaussians, new cameras, same shapes
         jax.block_until_ready(vg(g, r, "tiled", False))
-    assert len(traces) == outer and api.TRACE_COUNT == inner
+        jax.block_until_ready(one(g, r))
+    assert len(traces) == outer and api._render_batch._cache_size() == inner
 
 
 # ----------------------------------------------------------------------------------------- colour models
@@ -372,7 +378,7 @@ def test_pallas_kernels_lower_to_triton_for_cuda(batch):
 
 def test_backend_resolution_on_cpu():
     assert splat.resolve_backend("auto") == ("pallas" if jax.default_backend() == "gpu" and
-                                             pallas_gpu.probe() is None else "tiled")
+                                             api.probe_pallas() is None else "tiled")
     assert splat.resolve_backend("dense") == "dense"
     if jax.default_backend() != "gpu":
         with pytest.warns(RuntimeWarning, match="tiled XLA path"):

@@ -22,8 +22,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs import rollout, scene, tasks, workspace
-from envs.tasks import common as C
+from envs import cameras, rollout, scene, tasks, workspace
+from envs.tasks.base import TaskEnv
+from envs.tasks.expert import random_keyframes
+from envs.tasks.layout import COLOUR_NAMES, COLOUR_RGB, SPAWN_HALF
 from envs.world import ControlAction, KeyframeAction
 
 N_EXPERT = 6
@@ -73,7 +75,7 @@ def test_instructions_and_variations():
         jar.instruction(20)
     words = tasks.all_instructions()
     assert len(words) == 47 and len(set(words)) == 47
-    assert C.COLOUR_NAMES[:4] == ("red", "maroon", "lime", "green") and len(C.COLOUR_RGB) == 20
+    assert COLOUR_NAMES[:4] == ("red", "maroon", "lime", "green") and len(COLOUR_RGB) == 20
 
 
 @pytest.mark.parametrize("scene_name", list(tasks.TASK_SCENES))
@@ -88,12 +90,12 @@ def test_scene_models(scene_name):
     assert 0 < len(pairs) <= 24
     for i in range(m.nmesh):
         assert m.mesh_vertnum[i] <= 24
-    assert m.opt.impratio == C.TaskEnv.impratio
+    assert m.opt.impratio == TaskEnv.impratio
 
 
 # ---------------------------------------------------------------------------------------------- rollouts
 def _random_keyframes(key, K: int) -> KeyframeAction:
-    return C.random_keyframes(key, RANDOM_KFS, K)
+    return random_keyframes(key, RANDOM_KFS, K)
 
 
 def _hold_keyframes(k: KeyframeAction, K: int) -> KeyframeAction:
@@ -235,15 +237,9 @@ def test_smoke_shapes_step_render_colours(name):
     if name in ("close_jar", "open_jar"):  # the target jar wears the variation's colour
         t = np.asarray(r["s0"].info["target"])
         jar_rgb = rgba[np.arange(ROWS), env.jar_vis[t], :3]
-        assert np.allclose(jar_rgb, C.COLOUR_RGB[r["var"]])
+        assert np.allclose(jar_rgb, COLOUR_RGB[r["var"]])
         other = rgba[np.arange(ROWS), env.jar_vis[1 - t], :3]
         assert not np.any(np.all(np.isclose(other, jar_rgb), -1))
-    try:
-        from envs import cameras
-    except ImportError:  # pragma: no cover
-        pytest.skip("no cameras module")
-    if not hasattr(env, "render"):
-        pytest.skip("no renderer")
     rig = cameras.front_rig(16, 16)
     # the scene's first task renders the states of both tasks of the scene (same model, one compile)
     obs = rollout.compiled(r["scene_env"], "render", height=16, width=16)(r["s1"], rig)
@@ -263,4 +259,35 @@ def test_bad_variation_and_layout_bounds():
         free_bodies = [b for b in range(m.nbody) if m.body_jntadr[b] >= 0 and b != hand
                        and m.jnt_type[m.body_jntadr[b]] == mujoco.mjtJoint.mjJNT_FREE]
         xy = np.asarray(s0.data.xpos[:, free_bodies, :2])
-        assert np.all(np.abs(xy) <= C.SPAWN_HALF + 1e-6), (name, xy)
+        assert np.all(np.abs(xy) <= SPAWN_HALF + 1e-6), (name, xy)
+
+
+def test_task_interface_is_abstract_and_pick_and_place_rows():
+    """TaskEnv's interface is abstract (a task missing a method cannot be built); the shared pick-and-place helper
+    gives the 6 top-down keyframes every pick-and-place expert uses."""
+
+    class Incomplete(TaskEnv):
+        name = "incomplete"
+
+        def add_scene(self, b):
+            pass
+
+    with pytest.raises(TypeError, match="abstract"):
+        Incomplete()
+    from envs.tasks.expert import APPROACH_DZ, pick_and_place
+
+    k = pick_and_place(jnp.array([0.05, -0.02]), 0.03, 0.2, jnp.array([-0.1, 0.1]), 0.08, -0.4, lift_z=0.2,
+                       transport_yaw=0.2)
+    pos, quat = np.asarray(k.pos), np.asarray(k.quat)
+    np.testing.assert_allclose(pos[:, 2], [0.03 + APPROACH_DZ, 0.03, 0.2, 0.2, 0.08, 0.2], atol=1e-6)
+    np.testing.assert_allclose(pos[:3, :2], [[0.05, -0.02]] * 3, atol=1e-6)
+    np.testing.assert_allclose(pos[3:, :2], [[-0.1, 0.1]] * 3, atol=1e-6)
+    assert np.asarray(k.gripper_open).tolist() == [True, False, False, False, True, True]
+    assert np.asarray(k.ignore_collisions).tolist() == [False, True, False, False, True, False]
+    np.testing.assert_allclose(quat[3], quat[0], atol=1e-6)  # transport keeps the grasp yaw here
+    np.testing.assert_allclose(quat[4], quat[5], atol=1e-6)
+    assert not np.allclose(quat[4], quat[0])
+    down = np.array([0.0, 0.0, -1.0])
+    for q in quat:  # top-down: the TCP's z axis points at the table
+        w, x, y, z = q
+        np.testing.assert_allclose([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], down, atol=1e-6)

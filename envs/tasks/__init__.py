@@ -6,7 +6,9 @@
     tasks.all_instructions()             # every instruction of every task and variation (the vocabulary)
 
 Tasks of one scene (``TASK_SCENES``) build the identical MJCF; only their layout, success check and expert
-differ. ``PRETRAIN_TASKS`` are the tasks whose trajectories feed pretraining (paper App. B: open_jar and
+differ. Every task is an ``envs.tasks.base.TaskEnv``; the modules ``layout`` (colours, regions, spawn sampling),
+``grasp`` (clearance-based grasp yaws), ``expert`` (keyframe rows, pick-and-place) and ``mjcf`` (shared MJCF
+pieces) hold what the scenes share. ``PRETRAIN_TASKS`` are the tasks whose trajectories feed pretraining (paper App. B: open_jar and
 meat_on_grill share scenes with close_jar and meat_off_grill but their trajectories stay unseen).
 """
 
@@ -31,7 +33,7 @@ _CLASSES: dict[str, tuple[str, str]] = {
     "meat_on_grill": ("envs.tasks.grill", "MeatOnGrill"),
     "turn_tap": ("envs.tasks.tap", "TurnTap"),
     "phone_on_base": ("envs.tasks.phone", "PhoneOnBase"),
-    "pick_block": ("envs.tasks.common", "PickBlockTask"),
+    "pick_block": ("envs.tasks.pick_block", "PickBlock"),
 }
 LOADABLE: tuple[str, ...] = tuple(_CLASSES)
 

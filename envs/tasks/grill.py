@@ -1,7 +1,7 @@
 """The grill scene and its two tasks, ``meat_off_grill`` and ``meat_on_grill`` (RLBench namesakes, re-implemented).
 
 Scene (one MJCF for both tasks):
-- a tabletop grill: a fixture on damped planar joints (``common.planar_fixture_joints``), 15 x 22 cm, 5 cm
+- a tabletop grill: a fixture on damped planar joints (``envs.tasks.mjcf.planar_fixture_joints``), 15 x 22 cm, 5 cm
   tall; one collision box, with visual coals and grill bars on top. Its frame: local x along the short side
   (local -x faces the robot at zero yaw), local y along the long side;
 - a chicken drumstick: a free body (120 g) whose collision box (9 x 4.8 x 3.4 cm) carries visual capsules
@@ -19,13 +19,20 @@ both meats lie side by side on the grill, in ``meat_on_grill`` both lie on the t
 
 from __future__ import annotations
 
+import abc
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from envs import scene as S
-from envs.tasks import common as C
+from envs.tasks.base import TaskEnv
+from envs.tasks.expert import pick_and_place
+from envs.tasks.grasp import FINGERTIP_BELOW_TCP, fold_yaw
+from envs.tasks.layout import in_box, to_local, to_world
+from envs.tasks.mjcf import GRIP_CONTACT, planar_fixture_joints
 from envs.world import KeyframeAction, State
+from gem3d_jax.geometry.quaternion import quat_yaw
 
 MEATS = ("chicken", "steak")
 ALONG_X = (0.70710678, 0, 0.70710678, 0)  # turns a capsule's z axis onto x
@@ -47,7 +54,7 @@ OFF_HALF_Y = 0.13
 OFF_MAX_Z = 0.03  # ... lying on the table
 
 
-class GrillScene(C.TaskEnv):
+class GrillScene(TaskEnv):
     """A grill, a chicken drumstick and a steak (see the module docstring)."""
 
     scene_name = "grill"
@@ -63,7 +70,7 @@ class GrillScene(C.TaskEnv):
         )
         b.add_body(
             f"""<body name="grill" pos="0.05 0 {GRILL_H / 2}">
-            {C.planar_fixture_joints("grill")}
+            {planar_fixture_joints("grill")}
             <inertial pos="0 0 0" mass="3" diaginertia="0.02 0.02 0.02"/>
             {S.visual("grill_body", "box", (GRILL_HX, GRILL_HY, GRILL_H / 2 - 0.003), pos=(0, 0, -0.003),
                       rgba=(0.12, 0.12, 0.13, 1))}
@@ -83,13 +90,13 @@ class GrillScene(C.TaskEnv):
                       rgba=(0.86, 0.58, 0.28, 1))}
             {S.visual("chicken_bone", "capsule", (0.006, 0.008), pos=(-0.031, 0, 0.002), quat=ALONG_X,
                       rgba=(0.95, 0.93, 0.86, 1))}
-            {S.collision_twin("chicken_col", "box", CHICKEN_HALF, category=S.OBJECT, **C.GRIP_CONTACT)}
+            {S.collision_twin("chicken_col", "box", CHICKEN_HALF, category=S.OBJECT, **GRIP_CONTACT)}
             </body>"""
         )
         b.add_body(
             f"""<body name="steak" pos="-0.1 -0.06 {STEAK_HALF[2]}"><freejoint name="steak_free"/>
             <inertial pos="0 0 0" mass="0.15" diaginertia="5e-5 1e-4 1.4e-4"/>
-            {S.geom("steak", "box", STEAK_HALF, rgba=(0.55, 0.16, 0.13, 1), category=S.OBJECT, **C.GRIP_CONTACT)}
+            {S.geom("steak", "box", STEAK_HALF, rgba=(0.55, 0.16, 0.13, 1), category=S.OBJECT, **GRIP_CONTACT)}
             {S.visual("steak_fat", "box", (0.004, STEAK_HALF[1] - 0.002, STEAK_HALF[2] + 0.0005),
                       pos=(STEAK_HALF[0] - 0.0035, 0, 0), rgba=(0.93, 0.85, 0.75, 1))}
             </body>"""
@@ -121,7 +128,7 @@ class GrillScene(C.TaskEnv):
         qpos = self.set_joint(qpos, "grill_yaw", g_yaw)
         for i, m in enumerate(MEATS):
             loc = jnp.stack([base_x + jit[i, 0], slots[i] * SLOT_Y + jit[i, 1]])
-            xy = C.to_world(loc, g_xy, g_yaw)
+            xy = to_world(loc, g_xy, g_yaw)
             z = MEAT_HALF[i, 2] + (GRILL_H if self.meats_on_grill else 0.0)
             qpos = self.set_free(qpos, m, jnp.array([xy[0], xy[1], z]), g_yaw + jit[i, 2] + flip[i])
         info = {"target": jnp.asarray(variation, jnp.int32), "slots": slots.astype(jnp.float32)}
@@ -130,12 +137,12 @@ class GrillScene(C.TaskEnv):
     # --------------------------------------------------------------- state helpers
     def grill_pose(self, state: State) -> tuple[jax.Array, jax.Array]:
         """Grill centre (2,) and yaw ()."""
-        return state.data.xpos[self.grill_body, :2], C.quat_yaw(state.data.xquat[self.grill_body])
+        return state.data.xpos[self.grill_body, :2], quat_yaw(state.data.xquat[self.grill_body])
 
     def meat_pose(self, state: State, i: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Meat ``i`` centre (3,) and yaw ()."""
         b = jnp.asarray(self.meat_bodies)[i]
-        return state.data.xpos[b], C.quat_yaw(state.data.xquat[b])
+        return state.data.xpos[b], quat_yaw(state.data.xquat[b])
 
     def target_meat(self, state: State, variation) -> jax.Array:
         return state.info["target"] if variation is None else jnp.asarray(variation, jnp.int32)
@@ -146,35 +153,24 @@ class GrillScene(C.TaskEnv):
     def success(self, state: State) -> jax.Array:
         return self.in_target_region(state) & self.nothing_grasped(state)
 
+    @abc.abstractmethod
     def place_target(self, state: State, i: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Where the expert puts meat ``i``: centre xy (2,), support height (), gripper yaw or nan (keep)."""
-        raise NotImplementedError
 
     def expert_keyframes(self, state: State, variation=None) -> KeyframeAction:
         i = self.target_meat(state, variation)
         pos, yaw = self.meat_pose(state, i)
         half = jnp.asarray(MEAT_HALF)[i]
         bottom = pos[2] - half[2]
-        grasp_z = jnp.maximum(pos[2], bottom + C.FINGERTIP_BELOW_TCP + FINGERTIP_CLEAR)
+        grasp_z = jnp.maximum(pos[2], bottom + FINGERTIP_BELOW_TCP + FINGERTIP_CLEAR)
         tcp_above_bottom = grasp_z - bottom
-        g_yaw = C.fold_yaw(yaw)  # TCP x along the meat's long axis: fingers close across its width
+        g_yaw = fold_yaw(yaw)  # TCP x along the meat's long axis: fingers close across its width
         spot, support_z, place_yaw = self.place_target(state, i)
         place_yaw = jnp.where(jnp.isnan(place_yaw), g_yaw, place_yaw)
         # rotate through the smaller angle (a parallel gripper is symmetric under a half turn)
-        place_yaw = g_yaw + C.fold_yaw(place_yaw - g_yaw)
-        m3 = jnp.array([pos[0], pos[1], 0.0])
-        s3 = jnp.array([spot[0], spot[1], 0.0])
+        place_yaw = g_yaw + fold_yaw(place_yaw - g_yaw)
         place_z = support_z + tcp_above_bottom + DROP_DZ
-        return C.keyframes(
-            [
-                (m3 + jnp.array([0, 0, grasp_z + 0.10]), g_yaw, True, False),  # pre-grasp
-                (m3 + jnp.array([0, 0, grasp_z]), g_yaw, False, True),  # grasp
-                (m3 + jnp.array([0, 0, LIFT_Z]), g_yaw, False, False),  # lift
-                (s3 + jnp.array([0, 0, LIFT_Z]), place_yaw, False, False),  # transport
-                (s3 + jnp.array([0, 0, place_z]), place_yaw, True, True),  # place and release
-                (s3 + jnp.array([0, 0, LIFT_Z]), place_yaw, True, False),  # retreat
-            ]
-        )
+        return pick_and_place(pos[:2], grasp_z, g_yaw, spot, place_z, place_yaw, lift_z=LIFT_Z)
 
 
 class MeatOffGrill(GrillScene):
@@ -194,13 +190,13 @@ class MeatOffGrill(GrillScene):
     def in_target_region(self, state: State) -> jax.Array:
         g_xy, g_yaw = self.grill_pose(state)
         pos, _ = self.meat_pose(state, state.info["target"])
-        loc = C.to_local(pos[:2], g_xy, g_yaw)
+        loc = to_local(pos[:2], g_xy, g_yaw)
         return (loc[0] >= OFF_X[0]) & (loc[0] <= OFF_X[1]) & (jnp.abs(loc[1]) <= OFF_HALF_Y) & (pos[2] <= OFF_MAX_Z)
 
     def place_target(self, state, i):
         g_xy, g_yaw = self.grill_pose(state)
         loc = jnp.stack([TABLE_X, state.info["slots"][i] * SLOT_Y])
-        return C.to_world(loc, g_xy, g_yaw), jnp.zeros(()), C.fold_yaw(g_yaw)
+        return to_world(loc, g_xy, g_yaw), jnp.zeros(()), fold_yaw(g_yaw)
 
 
 class MeatOnGrill(GrillScene):
@@ -219,7 +215,7 @@ class MeatOnGrill(GrillScene):
     def in_target_region(self, state: State) -> jax.Array:
         g_xy, g_yaw = self.grill_pose(state)
         pos, _ = self.meat_pose(state, state.info["target"])
-        return C.in_box(pos, g_xy, g_yaw, ON_HALF, ON_Z)
+        return in_box(pos, g_xy, g_yaw, ON_HALF, ON_Z)
 
     def place_target(self, state, i):
         g_xy, _ = self.grill_pose(state)

@@ -1,7 +1,7 @@
 """The jars scene and its two tasks, ``close_jar`` and ``open_jar`` (RLBench namesakes, re-implemented).
 
 Scene (one MJCF for both tasks, so their compiled physics is the same program):
-- two jars: fixtures on damped planar joints (``common.planar_fixture_joints``), 7 cm tall, 5.2 cm wide; a
+- two jars: fixtures on damped planar joints (``envs.tasks.mjcf.planar_fixture_joints``), 7 cm tall, 5.2 cm wide; a
   visual cylinder in the jar's colour over a square collision box (half width 2.15 cm: its flats lie 4.5 mm
   inside the visual surface, its corners 4.4 mm outside);
 - two lids: free bodies (50 g), 6 cm wide and 2.4 cm thick, a grey visual cylinder over a square collision
@@ -12,7 +12,7 @@ Colliding pairs: lids vs table, lids vs jars, lids vs gripper (palm, 2 pads), ja
 (19 pairs; ``len(scene.colliding_pairs(env.mj_model))``). Excluded: jar vs palm and lid vs lid (see
 ``add_scene``).
 
-Variations: the 20 RLBench colours (``common.COLOURS``) of the target jar, for both tasks. (The GEM3D paper's
+Variations: the 20 RLBench colours (``envs.tasks.layout.COLOURS``) of the target jar, for both tasks. (The GEM3D paper's
 table lists 80 variations for open_jar; RLBench's open_jar has 20 colour variations and so does ours.) The
 target jar (index 0 or 1) is drawn per episode; the other jar gets a random distractor colour different from
 the target's. Colours live in ``state.info`` (``rgb`` (2, 3), ``colour_idx`` (2,), ``target`` ()) and reach the
@@ -31,8 +31,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import scene as S
-from envs.tasks import common as C
+from envs.tasks.base import TaskEnv
+from envs.tasks.expert import pick_and_place
+from envs.tasks.grasp import SQUARE_OFFSET_PENALTY, best_yaw, square_grasp_yaws
+from envs.tasks.layout import COLOUR_NAMES, COLOUR_RGB, SPAWN_HALF, sample_separated, tilt_cos
+from envs.tasks.mjcf import GRIP_CONTACT, planar_fixture_joints
 from envs.world import KeyframeAction, State
+from gem3d_jax.geometry.quaternion import quat_yaw
 
 JAR_R = 0.026  # jar radius (visual cylinder)
 JAR_BOX = 0.0215  # half width of the jar's square collision box
@@ -57,7 +62,7 @@ OPEN_MIN_DIST = 0.07  # target lid centre at least 7 cm from the target jar's ax
 OPEN_MAX_Z = 0.03  # ... and lying on the table (centre below 3 cm)
 
 
-class JarsScene(C.TaskEnv):
+class JarsScene(TaskEnv):
     """Two coloured jars and two lids (see the module docstring)."""
 
     scene_name = "jars"
@@ -71,7 +76,7 @@ class JarsScene(C.TaskEnv):
         for i in range(2):
             b.add_body(
                 f"""<body name="jar{i}" pos="0 0 {JAR_H / 2}">
-                {C.planar_fixture_joints(f"jar{i}")}
+                {planar_fixture_joints(f"jar{i}")}
                 <inertial pos="0 0 0" mass="0.5" diaginertia="0.0003 0.0003 0.0002"/>
                 {S.visual(f"jar{i}_vis", "cylinder", (JAR_R, JAR_H / 2), rgba=(0.8, 0.1, 0.1, 1))}
                 {S.visual(f"jar{i}_neck", "cylinder", (JAR_R * 0.8, 0.003), pos=(0, 0, JAR_H / 2 - 0.0025),
@@ -88,7 +93,7 @@ class JarsScene(C.TaskEnv):
                 {S.visual(f"lid{i}_knob", "cylinder", (LID_R * 0.45, 0.002), pos=(0, 0, LID_HALF - 0.0015),
                           rgba=(0.45, 0.46, 0.5, 1))}
                 {S.collision_twin(f"lid{i}_col", "box", (LID_BOX, LID_BOX, LID_HALF), category=S.OBJECT,
-                                  **C.GRIP_CONTACT)}
+                                  **GRIP_CONTACT)}
                 </body>"""
             )
         # Pairs left out (cost, see TaskEnv.max_contact_points): a jar and the palm (the pads, 4 cm longer, meet a
@@ -107,7 +112,7 @@ class JarsScene(C.TaskEnv):
     # --------------------------------------------------------------- language
     @classmethod
     def instruction_for(cls, variation: int) -> str:
-        return cls.template.format(colour=C.COLOUR_NAMES[variation])
+        return cls.template.format(colour=COLOUR_NAMES[variation])
 
     # --------------------------------------------------------------- layout
     def sample_layout(self, key, variation):
@@ -118,18 +123,18 @@ class JarsScene(C.TaskEnv):
         d = jax.random.randint(k_d, (), 0, 19)
         distractor = jnp.where(d >= variation, d + 1, d)
         colour_idx = jnp.where(target == 0, jnp.stack([variation, distractor]), jnp.stack([distractor, variation]))
-        rgb = jnp.asarray(C.COLOUR_RGB)[colour_idx]
+        rgb = jnp.asarray(COLOUR_RGB)[colour_idx]
         yaws = jax.random.uniform(k_yaw, (4,), minval=-jnp.pi, maxval=jnp.pi)
-        lim = C.SPAWN_HALF - 0.03
+        lim = SPAWN_HALF - 0.03
         if self.lids_on_jars:
-            xy = C.sample_separated(k_xy, 2, (-lim, -lim), (lim, lim), 0.16)
+            xy = sample_separated(k_xy, 2, (-lim, -lim), (lim, lim), 0.16)
             lid_xy = xy
         else:
             md = np.array(
                 [[0, 0.13, 0.13, 0.13], [0.13, 0, 0.13, 0.13], [0.13, 0.13, 0, 0.10], [0.13, 0.13, 0.10, 0]],
                 np.float32,
             )
-            pts = C.sample_separated(k_xy, 4, (-lim, -lim), (lim, lim), md)
+            pts = sample_separated(k_xy, 4, (-lim, -lim), (lim, lim), md)
             xy, lid_xy = pts[:2], pts[2:]
         qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
         for i in range(2):
@@ -185,7 +190,7 @@ class CloseJar(JarsScene):
         t = state.info["target"]
         jar = self.jar_xy(state)[t]
         lids = self.lid_pos(state)
-        tilt = jnp.stack([C.tilt_cos(state.data.xmat[b]) for b in self.lid_bodies])
+        tilt = jnp.stack([tilt_cos(state.data.xmat[b]) for b in self.lid_bodies])
         near = jnp.linalg.norm(lids[:, :2] - jar, axis=-1) <= CLOSE_RADIUS
         height = (lids[:, 2] >= SEAT_Z + CLOSE_DZ[0]) & (lids[:, 2] <= SEAT_Z + CLOSE_DZ[1])
         return jnp.any(near & height & (tilt >= CLOSE_TILT_COS))
@@ -205,21 +210,10 @@ class CloseJar(JarsScene):
         obs_xy = jnp.concatenate([jars, lids[1 - li][None, :2]], 0)
         obs_r = jnp.array([JAR_CORNER, JAR_CORNER, LID_CORNER])
         obs_top = jnp.array([JAR_H, JAR_H, 2 * LID_HALF])
-        cands = C.square_grasp_yaws(C.quat_yaw(state.data.xquat[self.lid_bodies][li]))
-        yaw, _ = C.best_yaw(lid[:2], grasp_z, obs_xy, obs_r, obs_top, cands, penalty=C.SQUARE_OFFSET_PENALTY)
-        jar3 = jnp.array([jars[t, 0], jars[t, 1], 0.0])
-        place_z = SEAT_Z + GRASP_DZ + DROP_DZ
-        lid3 = jnp.array([lid[0], lid[1], 0.0])
-        return C.keyframes(
-            [
-                (lid3 + jnp.array([0, 0, grasp_z + 0.10]), yaw, True, False),  # pre-grasp
-                (lid3 + jnp.array([0, 0, grasp_z]), yaw, False, True),  # grasp
-                (lid3 + jnp.array([0, 0, LIFT_Z]), yaw, False, False),  # lift
-                (jar3 + jnp.array([0, 0, LIFT_Z]), yaw, False, False),  # transport over the target jar
-                (jar3 + jnp.array([0, 0, place_z]), yaw, True, True),  # place and release
-                (jar3 + jnp.array([0, 0, LIFT_Z]), yaw, True, False),  # retreat
-            ]
-        )
+        cands = square_grasp_yaws(quat_yaw(state.data.xquat[self.lid_bodies][li]))
+        yaw, _ = best_yaw(lid[:2], grasp_z, obs_xy, obs_r, obs_top, cands, penalty=SQUARE_OFFSET_PENALTY)
+        place_z = SEAT_Z + GRASP_DZ + DROP_DZ  # over the target jar, released just above the seat
+        return pick_and_place(lid[:2], grasp_z, yaw, jars[t], place_z, yaw, lift_z=LIFT_Z)
 
 
 class OpenJar(JarsScene):
@@ -257,8 +251,8 @@ class OpenJar(JarsScene):
         obs_r = jnp.array([JAR_CORNER, LID_CORNER])
         obs_xy = jnp.stack([jars[t], jars[1 - t]])
         obs_top = jnp.array([JAR_H, SEAT_Z + LID_HALF])
-        yaws, clear = jax.vmap(lambda p: C.best_yaw(p, tcp_z, obs_xy, obs_r, obs_top))(spots)
-        inside = jnp.all(jnp.abs(spots) <= C.SPAWN_HALF + 0.04, -1)
+        yaws, clear = jax.vmap(lambda p: best_yaw(p, tcp_z, obs_xy, obs_r, obs_top))(spots)
+        inside = jnp.all(jnp.abs(spots) <= SPAWN_HALF + 0.04, -1)
         score = jnp.where(inside, jnp.minimum(clear, 0.05), -1.0) - 0.01 * jnp.linalg.norm(spots, axis=-1)
         i = jnp.argmax(score)
         return spots[i], yaws[i]
@@ -268,22 +262,11 @@ class OpenJar(JarsScene):
         lid = self.lid_pos(state)[t]
         grasp_z = lid[2] + GRASP_DZ
         jars = self.jar_xy(state)
-        lid_yaw = C.quat_yaw(state.data.xquat[self.lid_bodies][t])
-        yaw, _ = C.best_yaw(
+        lid_yaw = quat_yaw(state.data.xquat[self.lid_bodies][t])
+        yaw, _ = best_yaw(
             lid[:2], grasp_z, jars[1 - t][None], jnp.array([LID_CORNER]), jnp.array([SEAT_Z + LID_HALF]),
-            C.square_grasp_yaws(lid_yaw), penalty=C.SQUARE_OFFSET_PENALTY,
+            square_grasp_yaws(lid_yaw), penalty=SQUARE_OFFSET_PENALTY,
         )
         spot, yaw2 = self.place_spot(state, t)
-        lid3 = jnp.array([lid[0], lid[1], 0.0])
-        spot3 = jnp.array([spot[0], spot[1], 0.0])
-        place_z = REST_Z + GRASP_DZ + DROP_DZ
-        return C.keyframes(
-            [
-                (lid3 + jnp.array([0, 0, grasp_z + 0.10]), yaw, True, False),  # pre-grasp
-                (lid3 + jnp.array([0, 0, grasp_z]), yaw, False, True),  # grasp
-                (lid3 + jnp.array([0, 0, LIFT_Z]), yaw, False, False),  # lift the lid off
-                (spot3 + jnp.array([0, 0, LIFT_Z]), yaw2, False, False),  # transport over the free spot
-                (spot3 + jnp.array([0, 0, place_z]), yaw2, True, True),  # put it down and release
-                (spot3 + jnp.array([0, 0, LIFT_Z]), yaw2, True, False),  # retreat
-            ]
-        )
+        place_z = REST_Z + GRASP_DZ + DROP_DZ  # over the free spot, released just above the table
+        return pick_and_place(lid[:2], grasp_z, yaw, spot, place_z, yaw2, lift_z=LIFT_Z)

@@ -1,8 +1,9 @@
 """``pick_block``: one block on the table at a random position and yaw. The world's smoke task.
 
-Used by the controller's pick-and-lift test and the README demo (no language variations; it is not one
-of the paper's tasks). Success: the block's centre is at least 5 cm above its resting height while the
-gripper holds it.
+Used by the controller's pick-and-lift test, the keyframe tests and the physics benchmark (one variation, "pick
+up the block"; it is not one of the paper's tasks). Its physics is the world's plain one: MuJoCo's default impratio
+and no contact budget, the timing baseline of the paper's scenes. Success: the block's centre is at least 5 cm
+above its resting height while the gripper holds it.
 """
 
 from __future__ import annotations
@@ -11,30 +12,26 @@ import jax
 import jax.numpy as jnp
 
 from envs import scene as S
-from envs.world import KeyframeAction, State, TabletopEnv
+from envs.tasks.base import TaskEnv
+from envs.world import KeyframeAction, State
+from gem3d_jax.geometry.quaternion import top_down_quat, yaw_quat
 
 BLOCK_HALF = 0.025
 SPAWN_XY = 0.15  # block centre within +-15 cm of the table centre
 LIFT = 0.10
 
 
-def yaw_quat(yaw: jax.Array) -> jax.Array:
-    return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
+class PickBlock(TaskEnv):
+    """A red 5 cm block; the expert's 3 keyframes are pre-grasp, grasp (close), lift."""
 
-
-def top_down_quat(yaw: jax.Array) -> jax.Array:
-    """Gripper pointing down (z along world -z), fingers opening along the world direction yaw + 90 deg."""
-    down = jnp.asarray(S.DOWN_QUAT, jnp.float32)
-    from envs.world import quat_mul
-
-    return quat_mul(yaw_quat(yaw), down)
-
-
-class PickBlock(TabletopEnv):
     name = "pick_block"
     num_variations = 1
+    num_expert_keyframes = 3
+    impratio = 1.0
+    max_contact_points = None
+    max_geom_pairs = None
 
-    def build_scene(self, b: S.SceneBuilder) -> None:
+    def add_scene(self, b: S.SceneBuilder) -> None:
         h = BLOCK_HALF
         b.add_body(
             f"""<body name="block" pos="0 0 {h}"><freejoint name="block_free"/>
@@ -52,14 +49,19 @@ class PickBlock(TabletopEnv):
         qpos = qpos.at[a + 3 : a + 7].set(yaw_quat(yaw))
         return qpos, {"yaw": yaw}
 
-    def block_pose(self, state: State):
+    @classmethod
+    def instruction_for(cls, variation: int) -> str:
+        return "pick up the block"
+
+    def block_pose(self, state: State) -> tuple[jax.Array, jax.Array]:
+        """The block's centre (3,) and wxyz quaternion (4,)."""
         b = self.body_id("block")
         return state.data.xpos[b], state.data.xquat[b]
 
     def pick_keyframes(self, state: State) -> KeyframeAction:
         """Pre-grasp, grasp (close), lift: (3,) keyframes computed from the block's pose."""
         pos, quat = self.block_pose(state)
-        # Block yaw from its quaternion; grasp across the faces (fingers along a face normal).
+        # Block yaw from its quaternion (exact while it rests flat); grasp across two faces.
         yaw = 2.0 * jnp.arctan2(quat[3], quat[0])
         q = top_down_quat(yaw)
         above = pos + jnp.array([0.0, 0.0, 0.12])
@@ -72,12 +74,11 @@ class PickBlock(TabletopEnv):
             ignore_collisions=jnp.array([False, False, False]),
         )
 
-    def instruction(self, variation: int = 0) -> str:
-        return "pick up the red block"
+    def in_target_region(self, state: State) -> jax.Array:
+        return self.block_pose(state)[0][2] > BLOCK_HALF + 0.05
 
     def expert_keyframes(self, state: State, variation=None) -> KeyframeAction:
         return self.pick_keyframes(state)
 
     def success(self, state: State) -> jax.Array:
-        pos, _ = self.block_pose(state)
-        return (pos[2] > BLOCK_HALF + 0.05) & self.is_grasped(state, self.geom_id("block"))
+        return self.in_target_region(state) & self.is_grasped(state, self.geom_id("block"))

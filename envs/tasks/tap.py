@@ -1,7 +1,7 @@
 """The tap scene and its task ``turn_tap`` (RLBench namesake, re-implemented).
 
 Scene: a two-handle tap on a base plate, placed per episode on damped planar joints
-(``common.planar_fixture_joints``). Tap frame: local -x faces the robot at zero yaw (the spout points at it),
+(``envs.tasks.mjcf.planar_fixture_joints``). Tap frame: local -x faces the robot at zero yaw (the spout points at it),
 local +y is the robot's left. Parts:
 - a base plate (8 x 22 x 2 cm, visual only: a pad pushed down next to the tap stops at the table, 2 cm lower,
   which saves 3 of 18 colliding pairs), a vertical pipe (visual cylinder, collision box) and a spout (visual
@@ -27,8 +27,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import scene as S
-from envs.tasks import common as C
+from envs.tasks.base import TaskEnv
+from envs.tasks.expert import keyframes
+from envs.tasks.grasp import fold_yaw
+from envs.tasks.mjcf import GRIP_CONTACT, planar_fixture_joints
 from envs.world import KeyframeAction, State
+from gem3d_jax.geometry.quaternion import quat_yaw
 
 SIDES = ("left", "right")
 HANDLE_Y = 0.07  # handle axes at local y = +-7 cm
@@ -39,7 +43,7 @@ THRESHOLD = np.pi / 2
 Q0_RANGE = np.pi / 4
 
 
-class TapScene(C.TaskEnv):
+class TapScene(TaskEnv):
     scene_name = "tap"
 
     def add_scene(self, b: S.SceneBuilder) -> None:
@@ -55,7 +59,7 @@ class TapScene(C.TaskEnv):
                   <joint name="handle_{side}" type="hinge" axis="0 0 1" damping="0.05" armature="0.0005"
                          frictionloss="0.01"/>
                   <inertial pos="0 0 0" mass="0.05" diaginertia="2e-5 2e-5 2e-5"/>
-                  {S.geom(f"handle_{side}_bar", "box", BAR_HALF, rgba=chrome, category=S.FIXTURE, **C.GRIP_CONTACT)}
+                  {S.geom(f"handle_{side}_bar", "box", BAR_HALF, rgba=chrome, category=S.FIXTURE, **GRIP_CONTACT)}
                   {S.visual(f"handle_{side}_hub", "cylinder", (0.0085, BAR_HALF[2] + 0.003), rgba=chrome)}
                   {S.visual(f"handle_{side}_mark", "cylinder", (0.005, 0.001), pos=(0, 0, BAR_HALF[2] + 0.003),
                             rgba=mark)}
@@ -63,7 +67,7 @@ class TapScene(C.TaskEnv):
             )
         b.add_body(
             f"""<body name="tap" pos="0 0 0">
-            {C.planar_fixture_joints("tap")}
+            {planar_fixture_joints("tap")}
             <inertial pos="0 0 0.03" mass="2" diaginertia="0.01 0.01 0.01"/>
             {S.visual("tap_base", "box", (0.04, 0.11, 0.01), pos=(0, 0, 0.01), rgba=(0.55, 0.56, 0.6, 1))}
             {S.visual("tap_pipe", "cylinder", (0.016, 0.03), pos=(0, 0, 0.05), rgba=chrome)}
@@ -119,12 +123,12 @@ class TurnTap(TapScene):
         t = state.info["target"] if variation is None else jnp.asarray(variation, jnp.int32)
         b = jnp.asarray(self.handle_bodies)[t]
         hub = state.data.xpos[b]
-        yaw = C.fold_yaw(C.quat_yaw(state.data.xquat[b]))  # TCP x along the bar: fingers close across it
+        yaw = fold_yaw(quat_yaw(state.data.xquat[b]))  # TCP x along the bar: fingers close across it
         # turn towards zero yaw's side so that the final yaw stays within (-pi, pi) of the start
         turn = jnp.where(yaw > 0, -TURN, TURN)
         h3 = jnp.array([hub[0], hub[1], 0.0])
         grasp_z = hub[2] + 0.002
-        return C.keyframes(
+        return keyframes(
             [
                 (h3 + jnp.array([0, 0, grasp_z + 0.10]), yaw, True, False),  # pre-grasp over the hub
                 (h3 + jnp.array([0, 0, grasp_z]), yaw, False, True),  # grasp the bar

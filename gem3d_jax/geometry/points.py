@@ -1,11 +1,11 @@
 """Depth <-> world points, projection, and the scene-bounds test (pure jnp).
 
-Camera convention (envs/cameras.py): OpenCV pinhole, x right, y down, z forward; pixel (row i, column j)
+Camera convention (``gem3d_jax.geometry.camera``, docs/CONTRACTS.md §3): OpenCV pinhole, x right, y down, z forward; pixel (row i, column j)
 samples the image point (u, v) = (j + 0.5, i + 0.5); u = fx x / z + cx, v = fy y / z + cy; depth is metric
 z-depth, 0 where nothing was hit. ``cam2world`` (4, 4) maps camera to world coordinates.
 
-``bounds`` everywhere is a (2, 3) array, row 0 the minimum corner and row 1 the maximum
-(``envs.workspace.bounds_array()``). The box is closed: points on its faces are inside.
+``bounds`` everywhere is a (2, 3) array, row 0 the minimum corner and row 1 the maximum (``geometry.bounds``
+converts the other forms; a ``Bounds`` is accepted too). The box is closed: points on its faces are inside.
 
 The point samplers (``farthest_point_sample``, ``fps_numpy``, ``random_subsample``) live in
 ``gem3d_jax.geometry.sample`` and are re-exported here.
@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gem3d_jax.geometry.bounds import Bounds
 from gem3d_jax.geometry.sample import farthest_point_sample, fps_numpy, random_subsample
 
 __all__ = [
@@ -38,9 +39,9 @@ def _float_dtype(*xs):
 def check_bounds(bounds) -> jax.Array:
     """Validates a (2, 3) [min; max] box (values too, when concrete) and returns it as a jnp array.
 
-    Raises ValueError naming the bad shape or the axis whose max <= min.
+    Raises ValueError naming the bad shape or the axis whose max <= min. A ``Bounds`` is converted first.
     """
-    b = jnp.asarray(bounds)
+    b = jnp.asarray(bounds.array() if isinstance(bounds, Bounds) else bounds)
     if b.shape != (2, 3):
         raise ValueError(f"bounds must have shape (2, 3) = [min; max], got {tuple(b.shape)}")
     try:

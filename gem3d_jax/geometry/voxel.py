@@ -1,6 +1,6 @@
 """Voxel grids over the scene bounds: voxelisation (scatter-mean), trilinear sampling, pooling (pure jnp).
 
-Grid convention (docs/CONVENTIONS.md): volumes are channels-last ``(Dx, Dy, Dz, C)`` with axes (x, y, z) of the
+Grid convention (docs/CONTRACTS.md §1): volumes are channels-last ``(Dx, Dy, Dz, C)`` with axes (x, y, z) of the
 world; voxel (i, j, k) covers ``[min + idx * s, min + (idx + 1) * s)`` with ``s = (max - min) / D`` and has its
 centre at ``min + (idx + 0.5) * s``. The flat id of voxel (i, j, k) is ``(i * Dy + j) * Dz + k`` (C order of
 ``volume.reshape(-1, C)``), the order the policy's flattened translation heatmap uses. ``D`` is a Python int
@@ -188,7 +188,7 @@ def scatter_mean(
 def occupancy_volume(
     points: jax.Array, rgb: jax.Array, mask: jax.Array | None, bounds, D, *, normalize_rgb: bool = True
 ) -> jax.Array:
-    """PerAct's 10-channel voxel grid (lineage.md §2.2), channels-last (Dx, Dy, Dz, 10).
+    """PerAct's 10-channel voxel grid (docs/PAPER.md §2.2), channels-last (Dx, Dy, Dz, 10).
 
     points: (N, 3) world metres; rgb: (N, 3) in [0, 1]; mask (N,) bool or None. Channels (``OCCUPANCY_CHANNELS``):
     [0:3] mean colour, mapped to [-1, 1] by ``2 rgb - 1`` before averaging (PerAct's ``_norm_rgb``;

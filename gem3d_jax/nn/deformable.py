@@ -6,9 +6,9 @@ samples are projected to keys and values of that head, and
 
     logits_hk = <q_h, k_hk> / sqrt(head_dim) + CPB(dp_hk)_h,   A = softmax_k(logits),   out_h = (1/K) sum_k A_k v_hk
 
-(the extra 1/K after the softmax is the paper's, lineage §1.5; it only rescales). Heads are concatenated, an
+(the extra 1/K after the softmax is the paper's, docs/PAPER.md §1.5; it only rescales). Heads are concatenated, an
 output projection, a residual and a pre-norm FFN follow. Dot-product logits over sampled keys follow DAT
-(LeapLabTHU/DAT), not Deformable-DETR/VoxFormer's query-predicted weights (lineage §6.2).
+(LeapLabTHU/DAT), not Deformable-DETR/VoxFormer's query-predicted weights (docs/PAPER.md §6.2).
 
 Choices where the paper is silent (also in the README table):
 - offsets are ``tanh(raw) * offset_range`` in units of the *coarse cell* (the query's voxel, edge (max-min)/d),

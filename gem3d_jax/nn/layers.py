@@ -26,7 +26,7 @@ __all__ = [
     "count_params",
 ]
 
-LEAKY_SLOPE = 0.02  # PerAct / GNFactor's `lrelu` slope (lineage §2.3).
+LEAKY_SLOPE = 0.02  # PerAct / GNFactor's `lrelu` slope (docs/PAPER.md §2.3).
 
 
 def activation(name: str) -> Callable[[jax.Array], jax.Array]:

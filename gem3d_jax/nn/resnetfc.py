@@ -1,4 +1,4 @@
-"""ResNetFC (pixelNeRF / DVR, as used by GNFactor and ManiGaussian; lineage §3.1): a residual MLP whose latent
+"""ResNetFC (pixelNeRF / DVR, as used by GNFactor and ManiGaussian; docs/PAPER.md §3.1): a residual MLP whose latent
 code is added into the first ``combine_layer`` blocks.
 
 x (..., d_in) [positional encoding], z (..., d_latent) [volume feature] -> (..., d_out).

@@ -1,4 +1,4 @@
-"""SnowflakeNet's snowflake point deconvolution (SPD) with its skip-transformer (lineage §5.1), adapted to GEM3D.
+"""SnowflakeNet's snowflake point deconvolution (SPD) with its skip-transformer (docs/PAPER.md §5.1), adapted to GEM3D.
 
 Adaptation (paper §3.1.2; details ours): the global shape feature of SnowflakeNet is replaced by the per-point
 trilinear sample of the dense volume F at the parents; the context feature K_curr of one stage is the next

@@ -1,11 +1,11 @@
 """Shallow fusion 3D U-Net on channels-last volumes (B, D, D, D, C) -> (B, D, D, D, out_channels).
 
-Template: GNFactor / ManiGaussian's ``MultiLayer3DEncoderShallow`` (lineage §2.3): channels [8, 16, 32, 64],
+Template: GNFactor / ManiGaussian's ``MultiLayer3DEncoderShallow`` (docs/PAPER.md §2.3): channels [8, 16, 32, 64],
 a stride-1 block at full resolution, then per level a stride-2 block and a stride-1 block, additive skips on
 the way up and a final 1x1x1 convolution to 128 channels. Differences (our choices, paper: U-Net not given):
 - up-sampling is ``jax.image.resize`` (nearest or trilinear) to the skip's exact spatial shape followed by a
-  3x3x3 convolution, instead of ConvTranspose3d (slow and badly tuned on GPU, kernels.md §5). Resizing to the
-  skip's shape makes any D work: 100 -> 50 -> 25 -> 13 -> 25 -> 50 -> 100, and 20 -> 10 -> 5 -> 3 -> 5 -> 10 -> 20,
+  3x3x3 convolution, instead of ConvTranspose3d (slow and badly tuned on GPU, docs/ARCHITECTURE.md §5.2).
+  Resizing to the skip's shape makes any D work: 100 -> 50 -> 25 -> 13 -> 25 -> 50 -> 100, and 20 -> 10 -> 5 -> 3 -> 5 -> 10 -> 20,
   no padding or cropping needed.
 - GroupNorm + leaky ReLU (0.02) instead of InPlaceABN (batch norm): no running statistics, works at batch 1.
 """

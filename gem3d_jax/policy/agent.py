@@ -49,6 +49,16 @@ class Agent:
 
         self._act = act
 
+        @jax.jit
+        def logits(state, obs):
+            pts, valid = jax.vmap(geo.backproject)(obs["depth"], obs["K"], obs["cam2world"])
+            o = {"rgb": obs["rgb"], "points": pts, "valid": valid, "proprio": obs["proprio"],
+                 "lang_ids": obs["lang_ids"], "lang_mask": obs["lang_mask"]}
+            out = jax.vmap(lambda x: agent_core.forward(graphdef, state, x), in_axes=0)(o)
+            return {k: getattr(out, k)[:, 0] for k in ("trans", "rot", "grip", "coll")}
+
+        self._logits = logits
+
     @classmethod
     def load(cls, workdir: str, step: int | None = None) -> "Agent":
         from experiments.configs import PolicyRun
@@ -91,6 +101,11 @@ class Agent:
 
     def act(self, obs: dict, **_) -> KeyframeAction:
         return self._act(self._state, obs)
+
+    def logits(self, obs: dict) -> dict:
+        """The discrete heads' logits for a batch of observations (as ``act``): trans (B, D, D, D), rot (B, 3, R),
+        grip (B, 2), coll (B, 2)."""
+        return self._logits(self._state, obs)
 
 
 class OracleAgent:

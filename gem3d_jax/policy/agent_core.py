@@ -21,7 +21,7 @@ from flax import nnx
 from gem3d_jax.policy import labels as lab
 from gem3d_jax.policy.model import PolicyConfig
 
-__all__ = ["OBS_KEYS", "act", "make_act_fn"]
+__all__ = ["OBS_KEYS", "act", "forward", "make_act_fn"]
 
 # key -> shape for ONE scene (vmap adds the scene axis).
 OBS_KEYS = {
@@ -34,6 +34,19 @@ OBS_KEYS = {
 }
 
 
+def forward(graphdef: nnx.GraphDef, state: Any, obs: Mapping[str, jax.Array]):
+    """One scene's observation -> the model's raw outputs (``PolicyOutputs`` with a batch axis of 1), deterministic
+    (no dropout). graphdef, state, obs: as :func:`act`."""
+    missing = [k for k in OBS_KEYS if k not in obs]
+    if missing:
+        raise KeyError(f"obs is missing {missing} (needs {list(OBS_KEYS)})")
+    states = tuple(state) if isinstance(state, (tuple, list)) else (state,)
+    model = nnx.merge(graphdef, *states)
+    one = {k: jnp.asarray(obs[k])[None] for k in OBS_KEYS}
+    return model(one["rgb"], one["points"], one["valid"].astype(bool), one["proprio"].astype(jnp.float32),
+                 one["lang_ids"].astype(jnp.int32), one["lang_mask"].astype(bool), key=None)
+
+
 def act(graphdef: nnx.GraphDef, state: Any, obs: Mapping[str, jax.Array],
         cfg: PolicyConfig) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """One scene's observation -> (pos (3,) world metres, quat (4,) wxyz unit w >= 0, gripper_open () bool,
@@ -42,14 +55,7 @@ def act(graphdef: nnx.GraphDef, state: Any, obs: Mapping[str, jax.Array],
     graphdef, state: from ``nnx.split(model)``, or state = (params, rest) as in the TrainState.
     obs: dict with the keys and per-scene shapes of ``OBS_KEYS``.
     """
-    missing = [k for k in OBS_KEYS if k not in obs]
-    if missing:
-        raise KeyError(f"obs is missing {missing} (needs {list(OBS_KEYS)})")
-    states = tuple(state) if isinstance(state, (tuple, list)) else (state,)
-    model = nnx.merge(graphdef, *states)
-    one = {k: jnp.asarray(obs[k])[None] for k in OBS_KEYS}
-    out = model(one["rgb"], one["points"], one["valid"].astype(bool), one["proprio"].astype(jnp.float32),
-                one["lang_ids"].astype(jnp.int32), one["lang_mask"].astype(bool), key=None)
+    out = forward(graphdef, state, obs)
     if cfg.action_head == "discrete":
         pos, quat, grip, coll = lab.decode_logits(out, cfg.bounds_array, cfg.rot_res_deg)
     else:

@@ -121,6 +121,7 @@ def load_transitions(cfg: PolicyDataConfig, tokenizer) -> TransitionTable:
             g = np.asarray(ep["gripper_open"], bool)
             fingers = np.clip(np.asarray(ep["finger_pos"], np.float32), 0.0, 0.04)
             coll = np.asarray(ep["ignore_collisions"], bool)
+            chain_obs = {0} | {int(f) for f in ep.keyframes}
             for o, k, t in episode_transitions(ep, cfg):
                 if o not in row or k not in row:
                     raise ValueError(f"{p}: frames {o}/{k} have no stored images (image frames {img.tolist()})")
@@ -134,7 +135,10 @@ def load_transitions(cfg: PolicyDataConfig, tokenizer) -> TransitionTable:
                 tr["action_quat"].append(q if q[0] >= 0 else -q)
                 tr["action_grip"].append(bool(g[k]))
                 tr["action_coll"].append(bool(coll[max(k - 1, 0)]))
-                info.append({"task": task, "episode": p, "obs_frame": o, "target_frame": k, "time": t})
+                # chain: a keyframe-chain transition (o_0 or a keyframe -> the next keyframe), the kind a closed loop
+                # sees; the others are demo-augmentation starts
+                info.append({"task": task, "episode": p, "obs_frame": o, "target_frame": k, "time": t,
+                             "chain": o in chain_obs})
     if len(shapes) > 1:
         raise ValueError(f"episodes under {cfg.root} mix image shapes {sorted(shapes)}; collect them at one size")
     frames = {k: np.concatenate(v) for k, v in fr.items()}
@@ -145,7 +149,8 @@ def load_transitions(cfg: PolicyDataConfig, tokenizer) -> TransitionTable:
     return TransitionTable(frames=frames, trans=trans, info=info)
 
 
-def _obs(frames: dict, rows: jax.Array):
+def frame_observations(frames: dict, rows: jax.Array):
+    """Frames ``rows`` (B,) of the device frame table -> (rgb (B,H,W,3) in [0, 1], points (B,H,W,3), valid (B,H,W))."""
     rgb = frames["rgb"][rows].astype(jnp.float32) / 255.0
     depth = frames["depth"][rows].astype(jnp.float32) * ep_lib.DEPTH_SCALE
     points, valid = jax.vmap(geo.backproject)(depth, frames["K"][rows], frames["cam2world"][rows])
@@ -153,17 +158,22 @@ def _obs(frames: dict, rows: jax.Array):
 
 
 def make_batch(table: dict, ids: jax.Array, with_next: bool = True) -> dict:
-    """Gather transitions ``ids`` (B,) into the policy train step's batch dict (jit me)."""
+    """Gather transitions ``ids`` (B,) into the policy train step's batch dict (jit me). With a cached teacher table
+    (``table['frames']['teacher']``) the batch also carries ``teacher_tokens`` (and ``next_teacher_tokens``)."""
     t = jax.tree.map(lambda a: a[ids], table["trans"])
-    rgb, points, valid = _obs(table["frames"], t["obs"])
+    rgb, points, valid = frame_observations(table["frames"], t["obs"])
     batch = {
         "rgb": rgb, "points": points, "valid": valid,
         "proprio": t["proprio"], "lang_ids": t["lang_ids"].astype(jnp.int32), "lang_mask": t["lang_mask"].astype(bool),
         "action_pos": t["action_pos"], "action_quat": t["action_quat"],
         "action_grip": t["action_grip"], "action_coll": t["action_coll"],
     }
-    if with_next:
-        batch["next_rgb"], batch["next_points"], batch["next_valid"] = _obs(table["frames"], t["next"])
+    if "teacher" in table["frames"]:  # cached teacher tokens (distill.teacher_token_table): no o_{t+1} images needed
+        batch["teacher_tokens"] = table["frames"]["teacher"][t["obs"]]
+        if with_next:
+            batch["next_teacher_tokens"] = table["frames"]["teacher"][t["next"]]
+    elif with_next:
+        batch["next_rgb"], batch["next_points"], batch["next_valid"] = frame_observations(table["frames"], t["next"])
     return batch
 
 

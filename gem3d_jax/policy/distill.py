@@ -1,4 +1,4 @@
-"""Multi-step distillation from the frozen pretrained 3D extractor (paper §3.2, App. A.3; lineage §1.9).
+"""Multi-step distillation from the frozen pretrained 3D extractor (paper §3.2, App. A.3; docs/PAPER.md §1.9).
 
   teacher F_t, F_{t+1} (B, D, D, D, C_f = 128)  --patchify_mean (p^3 average pooling)-->  x~ (B, T, C_f)
   policy x_t (encoder token grid, (B, T, C)), x_{t+1} (Perceiver decoder output over the grid, (B, T, C))
@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from gem3d_jax.policy.encoder import patchify_mean_batch
 
 __all__ = ["DISTILL_MODES", "TEACHER_MODES", "cosine_distance", "distill_lambda", "teacher_tokens",
-           "distill_terms"]
+           "distill_terms", "teacher_token_table"]
 
 DISTILL_MODES = ("multi_step", "single_step", "none", "pretrain_finetune")
 TEACHER_MODES = ("multi_step", "single_step")  # modes that run a frozen teacher
@@ -83,3 +83,29 @@ def distill_terms(z_t: jax.Array, ref_t: jax.Array, z_next: jax.Array | None = N
                              "differ in shape")
         nxt = jnp.mean(cosine_distance(z_next, jax.lax.stop_gradient(ref_next)))
     return dict(distill_t=t, distill_next=nxt, distill=t + nxt)
+
+
+def teacher_token_table(teacher_graphdef, teacher_state, frames: dict, patch: int, chunk: int = 8) -> jax.Array:
+    """The frozen teacher's reference tokens of every stored frame, computed once: (F, T, C_f) float32.
+
+    Without SE(3) augmentation a frame's teacher tokens never change, so the train step can read them from this
+    table instead of running the teacher on o_t and o_{t+1} at every step (``data.make_batch`` gathers them as
+    ``teacher_tokens`` / ``next_teacher_tokens``). frames: the device frame table of ``data.TransitionTable``.
+    """
+    from flax import nnx
+
+    from gem3d_jax.policy.data import frame_observations
+
+    n = int(frames["rgb"].shape[0])
+
+    @jax.jit
+    def run(state, rows):
+        rgb, pts, valid = frame_observations(frames, rows)
+        F, _ = nnx.merge(teacher_graphdef, state)(rgb, pts, valid)
+        return teacher_tokens(F.astype(jnp.float32), patch)
+
+    out = []
+    for s in range(0, n, chunk):
+        rows = jnp.minimum(jnp.arange(s, s + chunk), n - 1)  # one shape: the last chunk repeats the last frame
+        out.append(run(teacher_state, rows)[: min(chunk, n - s)])
+    return jnp.concatenate(out)

@@ -60,18 +60,24 @@ class VoxelEncoder(nnx.Module):
     """PerAct's fresh voxel encoder. (rgb, points, valid) batched -> (d0 (B,D,D,D,C_v), grid (B,G,G,G,C_v))."""
 
     def __init__(self, D: int, patch: int, bounds: np.ndarray, voxel_dim: int, in_channels: int = 10, *,
-                 dtype=jnp.float32, rngs: nnx.Rngs):
+                 token_norm: bool = False, dtype=jnp.float32, rngs: nnx.Rngs):
         self.D, self.patch = int(D), int(patch)
-        self.bounds = tuple(float(v) for v in np.asarray(bounds, np.float32).reshape(-1))  # static, (2, 3) flat
+        self.bounds = geo.flat_bounds(bounds)  # static: 6 numbers
         self.pre = nnx.Conv(in_channels, voxel_dim, (1, 1, 1), dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         # paper: "patchify", PerAct Conv3D k=5 s=5; we use k=s=p with VALID padding (D must be divisible by p).
         # (a k = s = p conv computed as space-to-depth + matmul: the same function, fast on XLA:CPU too)
         self.patchify = PatchConv3D(voxel_dim, voxel_dim, patch, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        # token_norm (ours; PerAct has none): a LayerNorm over each patch token's channels. An occupancy grid is
+        # sparse (a 32x32 view fills ~3% of a 32^3 grid), so at init a token's scene content is ~1e-3 of the
+        # N(0, 1) positional encoding added to it; normalising the token lets the content be seen from step 0.
+        self.token_norm = nnx.LayerNorm(voxel_dim, epsilon=1e-5, dtype=jnp.float32, rngs=rngs) if token_norm else None
 
     def __call__(self, rgb: jax.Array, points: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
-        vol = voxelize_batch(rgb, points, valid, np.asarray(self.bounds, np.float32).reshape(2, 3), self.D)
+        vol = voxelize_batch(rgb, points, valid, geo.bounds_array(self.bounds), self.D)
         d0 = lrelu(self.pre(vol))
         grid = lrelu(self.patchify(d0))
+        if self.token_norm is not None:
+            grid = self.token_norm(grid.astype(jnp.float32)).astype(grid.dtype)
         return d0, grid
 
 
@@ -109,14 +115,14 @@ class ObservationEncoder(nnx.Module):
     """
 
     def __init__(self, volume_encoder: nnx.Module, language: nnx.Module, *, grid: int, voxel_dim: int,
-                 proprio_dim: int, lang_len: int, dtype=jnp.float32, rngs: nnx.Rngs):
+                 proprio_dim: int, lang_len: int, pos_init_std: float = 1.0, dtype=jnp.float32, rngs: nnx.Rngs):
         self.volume = volume_encoder
         self.language = language
         self.grid, self.lang_len = int(grid), int(lang_len)
         token_dim = 2 * voxel_dim
         self.proprio = nnx.Linear(proprio_dim, voxel_dim, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
-        # PerAct: learnable positional encoding over the whole sequence, ~N(0, 1).
-        self.pos = nnx.Param(jax.random.normal(rngs.params(), (self.lang_len + self.grid ** 3, token_dim)))
+        # PerAct: learnable positional encoding over the whole sequence, ~N(0, 1) (pos_init_std = 1).
+        self.pos = nnx.Param(pos_init_std * jax.random.normal(rngs.params(), (self.lang_len + self.grid ** 3, token_dim)))
 
     def __call__(self, rgb, points, valid, proprio, lang_ids, lang_mask) -> dict:
         d0, grid = self.volume(rgb, points, valid)

@@ -1,4 +1,4 @@
-"""PerAct's action heads, decoding a_t from the Perceiver's output grid x_{t+1} (lineage §2.3, §2.5).
+"""PerAct's action heads, decoding a_t from the Perceiver's output grid x_{t+1} (docs/PAPER.md §2.3, §2.5).
 
 Translation (``TranslationHead``): the token grid (G, G, G, C) is upsampled to the voxel grid (D = G p), concatenated
 with the encoder's d0 (skip), Conv3D k3 (-> C_v) + leaky ReLU = the final volume u, then Conv3D k3 (-> 1) gives one
@@ -25,9 +25,11 @@ from gem3d_jax.policy.encoder import lrelu
 from gem3d_jax.nn.layers import Conv3D, PatchConvTranspose3D
 from gem3d_jax.policy.perceiver import fan_in_uniform
 
-__all__ = ["spatial_softmax_3d", "global_max_pool", "pooled_features", "TranslationHead", "ActionMLP", "L2_DIM"]
+__all__ = ["spatial_softmax_3d", "global_max_pool", "pooled_features", "TranslationHead", "ActionMLP",
+           "RunningStandardize", "L2_DIM", "FEATURE_NORMS"]
 
 L2_DIM = 9
+FEATURE_NORMS = ("none", "layer", "running")
 
 
 def spatial_softmax_3d(x: jax.Array, temperature: float = 0.01) -> jax.Array:
@@ -92,14 +94,63 @@ class TranslationHead(nnx.Module):
         return logits, u
 
 
-class ActionMLP(nnx.Module):
-    """features (B, F) -> (B, out_dim): Dense hidden + lrelu -> Dense final_dim + lrelu -> Dense out_dim (PerAct)."""
+class RunningStandardize(nnx.Module):
+    """Per-feature standardisation with running statistics: (x - mean) / sqrt(var + eps), x (B, F) -> (B, F).
 
-    def __init__(self, feat_dim: int, hidden: int, final_dim: int, out_dim: int, *, dtype=jnp.float32,
-                 rngs: nnx.Rngs):
+    The statistics are not learned: with ``update=True`` (the train step) the batch's mean and variance are merged
+    into them first, as a cumulative average over the first ``1 / (1 - momentum)`` updates and an exponential moving
+    average after that; without (inference) the stored ones are used, so a batch of one acts like any other. No
+    gradient flows into the statistics. (The running normaliser of RL observations, e.g. Brax's; not BatchNorm,
+    whose batch statistics at the paper's batch size of 1 would be meaningless.)
+    """
+
+    def __init__(self, num_features: int, momentum: float = 0.99, eps: float = 1e-6):
+        self.momentum, self.eps = float(momentum), float(eps)
+        self.mean = nnx.BatchStat(jnp.zeros((num_features,), jnp.float32))
+        self.var = nnx.BatchStat(jnp.ones((num_features,), jnp.float32))
+        self.count = nnx.BatchStat(jnp.zeros((), jnp.float32))
+
+    def __call__(self, x: jax.Array, update: bool = False) -> jax.Array:
+        x = x.astype(jnp.float32)
+        if update:
+            xs = jax.lax.stop_gradient(x)
+            n = self.count[...] + 1.0
+            w = jnp.maximum(1.0 / n, 1.0 - self.momentum)  # cumulative average first, then EMA
+            bm, bv = jnp.mean(xs, axis=0), jnp.var(xs, axis=0)
+            m_old = self.mean[...]
+            m_new = m_old + w * (bm - m_old)
+            # the variance around the new mean of (old population, weight 1 - w) and (batch, weight w)
+            v_new = (1 - w) * (self.var[...] + (m_old - m_new) ** 2) + w * (bv + (bm - m_new) ** 2)
+            v_new = jnp.where(n == 1.0, bv, v_new)
+            self.mean[...], self.var[...], self.count[...] = m_new, v_new, n
+        return (x - self.mean[...]) / jnp.sqrt(self.var[...] + self.eps)
+
+
+class ActionMLP(nnx.Module):
+    """features (B, F) -> (B, out_dim): Dense hidden + lrelu -> Dense final_dim + lrelu -> Dense out_dim (PerAct).
+
+    norm (ours; PerAct has none): 'layer' = a LayerNorm over the features; 'running' = :class:`RunningStandardize`
+    (each feature standardised over samples). The pooled features vary little between scenes relative to their
+    size (max-pools of activations that are large everywhere, spatial-softmax positions that move by a few
+    hundredths of the box): measured on the tiny preset, an MLP on the raw features of a trained policy learns only
+    the label prior of the rotation and gripper heads in 600 steps, on the same features standardised over samples
+    it fits 88% / 95% of them (results/policy_learning.md).
+    """
+
+    def __init__(self, feat_dim: int, hidden: int, final_dim: int, out_dim: int, *, norm: str = "none",
+                 dtype=jnp.float32, rngs: nnx.Rngs):
+        if norm not in FEATURE_NORMS:
+            raise ValueError(f"norm must be one of {FEATURE_NORMS}, got {norm!r}")
+        self.norm_kind = norm
+        self.norm = (nnx.LayerNorm(feat_dim, epsilon=1e-5, dtype=jnp.float32, rngs=rngs) if norm == "layer"
+                     else RunningStandardize(feat_dim) if norm == "running" else None)
         self.fc0 = nnx.Linear(feat_dim, hidden, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         self.fc1 = nnx.Linear(hidden, final_dim, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         self.out = nnx.Linear(final_dim, out_dim, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
 
-    def __call__(self, feats: jax.Array) -> jax.Array:
+    def __call__(self, feats: jax.Array, update_stats: bool = False) -> jax.Array:
+        if self.norm_kind == "running":
+            feats = self.norm(feats, update=update_stats)
+        elif self.norm is not None:
+            feats = self.norm(feats.astype(jnp.float32))
         return self.out(lrelu(self.fc1(lrelu(self.fc0(feats))))).astype(jnp.float32)

@@ -1,6 +1,6 @@
 """PerAct's discrete action labels: a keyframe action <-> (voxel index, 3 Euler bins, gripper, collision). Pure jnp.
 
-Encoding (lineage §2.5):
+Encoding (docs/PAPER.md §2.5):
   translation: the voxel holding the gripper position, ``floor((pos - min) / voxel)`` clipped to [0, D-1] per axis
                (``geometry.voxel_coords``, the voxeliser's own rule), so decoding gives that voxel's centre;
   rotation:    quaternion (w, x, y, z) made unit and w >= 0 -> Euler 'xyz' (scipy's extrinsic convention, degrees,
@@ -72,10 +72,9 @@ def rot_bin_distance(a: jax.Array, b: jax.Array, n_bins: int) -> jax.Array:
     return jnp.minimum(d, n_bins - d)
 
 
-def _canonical_quat(q: jax.Array) -> jax.Array:
-    q = q.astype(jnp.float32)
-    q = q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
-    return jnp.where(q[..., :1] < 0, -q, q)
+def _unit_w_positive(q: jax.Array) -> jax.Array:
+    """(..., 4) -> unit length with w >= 0 (one rotation, one representative)."""
+    return geo.quat_canonical(geo.quat_normalize(jnp.asarray(q, jnp.float32)))
 
 
 def encode_action(pos: jax.Array, quat: jax.Array, gripper_open, ignore_collisions, bounds, D: int,
@@ -91,7 +90,7 @@ def encode_action(pos: jax.Array, quat: jax.Array, gripper_open, ignore_collisio
     b = _bounds(bounds)
     pos = jnp.asarray(pos, jnp.float32)
     ijk = jnp.clip(geo.voxel_coords(pos, b, D)[0].astype(jnp.int32), 0, D - 1)
-    q = _canonical_quat(jnp.asarray(quat))
+    q = _unit_w_positive(jnp.asarray(quat))
     euler = geo.quat_to_euler_xyz(q, degrees=True)  # scipy 'xyz' (extrinsic), a, c in (-180, 180]
     bins = jnp.round((euler + 180.0) / rot_res_deg).astype(jnp.int32) % n
     grip = (jnp.asarray(gripper_open) > 0.5).astype(jnp.int32)
@@ -107,7 +106,7 @@ def decode_action(labels: ActionLabels, bounds, D: int,
     pos = voxel_centre(labels.trans_idx, bounds, D)
     euler = labels.rot_bins.astype(jnp.float32) * rot_res_deg - 180.0
     quat = geo.euler_xyz_to_quat(euler, degrees=True)
-    return pos, _canonical_quat(quat), labels.grip.astype(bool), labels.coll.astype(bool)
+    return pos, _unit_w_positive(quat), labels.grip.astype(bool), labels.coll.astype(bool)
 
 
 def logits_to_labels(outputs) -> ActionLabels:
@@ -136,7 +135,7 @@ def encode_l2_target(pos: jax.Array, quat: jax.Array, gripper_open, ignore_colli
     gripper_open (1), ignore_collisions (1)] (the last two 0/1)."""
     b = _bounds(bounds)
     xyz = 2.0 * (jnp.asarray(pos, jnp.float32) - b[0]) / (b[1] - b[0]) - 1.0
-    q = _canonical_quat(jnp.asarray(quat))
+    q = _unit_w_positive(jnp.asarray(quat))
     g = (jnp.asarray(gripper_open) > 0.5).astype(jnp.float32)[..., None]
     c = (jnp.asarray(ignore_collisions) > 0.5).astype(jnp.float32)[..., None]
     return jnp.concatenate([xyz, q, g, c], axis=-1)
@@ -148,4 +147,4 @@ def decode_l2(vec: jax.Array, bounds) -> tuple[jax.Array, jax.Array, jax.Array, 
     b = _bounds(bounds)
     xyz = jnp.clip(vec[..., :3], -1.0, 1.0)
     pos = b[0] + (xyz + 1.0) * 0.5 * (b[1] - b[0])
-    return pos, _canonical_quat(vec[..., 3:7]), vec[..., 7] > 0.5, vec[..., 8] > 0.5
+    return pos, _unit_w_positive(vec[..., 3:7]), vec[..., 7] > 0.5, vec[..., 8] > 0.5

@@ -1,4 +1,4 @@
-"""The GEM3D policy: configuration and the full NNX module (paper §3.2, App. A.3; lineage §1.3, §1.9, §2.3).
+"""The GEM3D policy: configuration and the full NNX module (paper §3.2, App. A.3; docs/PAPER.md §1.3, §1.9, §2.3).
 
   observation o_t (front view) --ObservationEncoder--> x_t (T tokens), language, proprio -> sequence (L + T)
   --PerceiverIO (latent dynamics)--> decoder output; its grid part is x_{t+1} (T tokens)
@@ -21,9 +21,10 @@ import numpy as np
 from flax import nnx, struct
 
 from envs import workspace
+from gem3d_jax import geometry as geo
 from gem3d_jax.policy.distill import DISTILL_MODES, TEACHER_MODES
 from gem3d_jax.policy.encoder import ExtractorEncoder, ObservationEncoder, VoxelEncoder
-from gem3d_jax.policy.heads import L2_DIM, ActionMLP, TranslationHead, pooled_features
+from gem3d_jax.policy.heads import FEATURE_NORMS, L2_DIM, ActionMLP, TranslationHead, pooled_features
 from gem3d_jax.policy.labels import num_rot_bins
 from gem3d_jax.policy.language import LearnedLanguageEncoder, PrecomputedTextFeatures, TextFeatureTable
 from gem3d_jax.policy.perceiver import PerceiverIO, fan_in_uniform
@@ -44,7 +45,7 @@ class PolicyConfig:
     # --- voxel grid and token grid
     D: int = 48                      # paper: 100 (pretrain and policy share it)
     patch: int = 4                   # paper: 5 (100/5 = 20, 20^3 = 8000 tokens)
-    bounds: tuple[float, ...] = workspace.SCENE_BOUNDS  # (x0,y0,z0,x1,y1,z1); paper: RLBench's box (lineage §1.2)
+    bounds: tuple[float, ...] = workspace.SCENE_BOUNDS  # (x0,y0,z0,x1,y1,z1); paper: RLBench's box (docs/PAPER.md §1.2; ours: docs/CONTRACTS.md §2)
     in_channels: int = 10            # PerAct's occupancy channels
     voxel_dim: int = 64              # PerAct im_channels 64; token width = 2 x this (patch feats ++ proprio)
     proprio_dim: int = 4             # [gripper_open, finger_l, finger_r, time] (PerAct LOW_DIM_SIZE)
@@ -70,6 +71,10 @@ class PolicyConfig:
     upsample: str = "peract"         # 'peract' (conv k p, trilinear x p, conv k p) | 'transpose' (one ConvTranspose)
     rot_res_deg: int = 5             # PerAct/paper: 5 degrees -> 72 bins per axis
     spatial_softmax_temp: float = 0.01  # PerAct SpatialSoftmax3D temperature
+    head_norm: str = "none"          # the action MLP's input features: 'none' (PerAct) | 'layer' | 'running' (heads.py)
+    token_norm: bool = False         # LayerNorm on the fresh encoder's patch tokens (PerAct: none)
+    pos_init_std: float = 1.0        # std of the learned positional encoding at init (PerAct: 1)
+    local_head: bool = False         # the MLP also reads x_t, x_{t+1} and u at the translation target (PerAct: pooled only)
     trans_weight: float = 1.0        # PerAct loss weights: all 1
     rot_weight: float = 1.0
     grip_weight: float = 1.0
@@ -86,6 +91,11 @@ class PolicyConfig:
     b2: float = 0.999
     eps: float = 1e-8
     grad_clip_norm: float = 0.0      # 0 = off (paper: not given; PerAct: none)
+    lr_schedule: str = "constant"    # 'constant' (paper / PerAct) | 'cosine' (linear warm-up, cosine decay to 0)
+    warmup_frac: float = 0.0         # warm-up length as a fraction of total_steps (cosine schedule)
+    # --- labels (0 = PerAct's one-hot targets)
+    trans_label_sigma: float = 0.0   # Gaussian label smoothing of the translation heatmap target, in voxels
+    rot_label_sigma: float = 0.0     # Gaussian (circular) label smoothing of the rotation bins, in bins
     # --- SE(3) augmentation inside the step (PerAct: aug_xyz 0.125, aug_rpy [0, 0, 45], 5-degree steps)
     augment: bool = True
     aug_trans_frac: float = 0.125
@@ -121,7 +131,7 @@ class PolicyConfig:
 
     @property
     def bounds_array(self) -> np.ndarray:
-        return np.asarray(self.bounds, np.float32).reshape(2, 3)
+        return geo.bounds_array(self.bounds)
 
     @property
     def compute_dtype(self):
@@ -153,7 +163,8 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.bounds must be finite with max > min on each axis, got {self.bounds!r}")
         num_rot_bins(self.rot_res_deg)
         choices = dict(lang_encoder=("learned", "precomputed"), action_head=("discrete", "l2"),
-                       upsample=("peract", "transpose"), distill=DISTILL_MODES, dtype=tuple(_DTYPES))
+                       upsample=("peract", "transpose"), distill=DISTILL_MODES, dtype=tuple(_DTYPES),
+                       head_norm=FEATURE_NORMS)
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"PolicyConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -169,6 +180,13 @@ class PolicyConfig:
         if self.aug_yaw_step_deg <= 0 or self.aug_max_yaw_deg < 0:
             raise ValueError(f"PolicyConfig.aug_max_yaw_deg / aug_yaw_step_deg must be >= 0 / > 0, got "
                              f"{self.aug_max_yaw_deg!r} / {self.aug_yaw_step_deg!r}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"PolicyConfig.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+        if not 0.0 <= self.warmup_frac < 1.0:
+            raise ValueError(f"PolicyConfig.warmup_frac must be in [0, 1), got {self.warmup_frac!r}")
+        if self.trans_label_sigma < 0 or self.rot_label_sigma < 0:
+            raise ValueError(f"PolicyConfig.trans_label_sigma / rot_label_sigma must be >= 0, got "
+                             f"{self.trans_label_sigma!r} / {self.rot_label_sigma!r}")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip_norm < 0:
             raise ValueError(f"PolicyConfig lr > 0, weight_decay >= 0, grad_clip_norm >= 0 required, got "
                              f"{self.lr!r}, {self.weight_decay!r}, {self.grad_clip_norm!r}")
@@ -269,7 +287,8 @@ class PolicyModel(nnx.Module):
         else:
             if extractor is not None:
                 raise ValueError(f"extractor is only used with distill='pretrain_finetune', not {cfg.distill!r}")
-            volume = VoxelEncoder(cfg.D, cfg.patch, cfg.bounds_array, Cv, cfg.in_channels, dtype=dt, rngs=rngs)
+            volume = VoxelEncoder(cfg.D, cfg.patch, cfg.bounds_array, Cv, cfg.in_channels, token_norm=cfg.token_norm,
+                                  dtype=dt, rngs=rngs)
         if cfg.lang_encoder == "precomputed":
             if text_features is None:
                 raise ValueError("lang_encoder='precomputed' needs text_features (language.load_text_features)")
@@ -280,23 +299,29 @@ class PolicyModel(nnx.Module):
         else:
             language = LearnedLanguageEncoder(cfg.vocab_size, cfg.max_lang_len, C, rngs=rngs)
         self.encoder = ObservationEncoder(volume, language, grid=cfg.grid, voxel_dim=Cv, proprio_dim=cfg.proprio_dim,
-                                          lang_len=cfg.max_lang_len, dtype=dt, rngs=rngs)
+                                          lang_len=cfg.max_lang_len, pos_init_std=cfg.pos_init_std, dtype=dt,
+                                          rngs=rngs)
         self.perceiver = PerceiverIO(C, cfg.num_latents, cfg.latent_dim, cfg.depth, cfg.latent_heads,
                                      cfg.latent_dim_head, cfg.cross_heads, cfg.cross_dim_head, cfg.ffn_mult,
                                      cfg.input_dropout, cfg.attn_dropout, dtype=dt, rngs=rngs)
         if cfg.action_head == "discrete":
             self.trans_head = TranslationHead(C, Cv, cfg.final_dim, cfg.patch, cfg.upsample, dtype=dt, rngs=rngs)
-            self.mlp = ActionMLP(4 * Cv + 4 * C + 4 * Cv, cfg.head_hidden, cfg.final_dim, 3 * cfg.rot_bins + 4,
-                                 dtype=dt, rngs=rngs)
+            feat = 4 * Cv + 4 * C + 4 * Cv + (2 * C + Cv if cfg.local_head else 0)
+            self.mlp = ActionMLP(feat, cfg.head_hidden, cfg.final_dim, 3 * cfg.rot_bins + 4,
+                                 norm=cfg.head_norm, dtype=dt, rngs=rngs)
         else:
             self.trans_head = None
-            self.mlp = ActionMLP(4 * Cv + 4 * C, cfg.head_hidden, cfg.final_dim, L2_DIM, dtype=dt, rngs=rngs)
+            self.mlp = ActionMLP(4 * Cv + 4 * C, cfg.head_hidden, cfg.final_dim, L2_DIM, norm=cfg.head_norm, dtype=dt,
+                                 rngs=rngs)
         # One linear map C -> C_f for both x_t and x_{t+1} (paper: "a linear map"; sharing is our choice).
         self.distill_proj = (nnx.Linear(C, cfg.teacher_dim, kernel_init=fan_in_uniform, rngs=rngs)
                              if cfg.uses_teacher else None)
 
-    def __call__(self, rgb, points, valid, proprio, lang_ids, lang_mask, *, key: jax.Array | None = None
-                 ) -> PolicyOutputs:
+    def __call__(self, rgb, points, valid, proprio, lang_ids, lang_mask, *, key: jax.Array | None = None,
+                 trans_idx: jax.Array | None = None, update_stats: bool = False) -> PolicyOutputs:
+        """trans_idx (B, 3) int: where the ``local_head`` reads its features (training: the label voxel, as teacher
+        forcing); None = the arg-max of the model's own heatmap (inference). update_stats: merge this batch into the
+        running feature statistics (``head_norm='running'``; the train step sets it, inference does not)."""
         cfg = self.cfg
         _check_inputs(cfg, rgb, points, valid, proprio, lang_ids, lang_mask)
         enc = self.encoder(rgb, points, valid, proprio, lang_ids, lang_mask)
@@ -309,19 +334,38 @@ class PolicyModel(nnx.Module):
         T = cfg.spatial_softmax_temp
         if cfg.action_head == "discrete":
             trans, u = self.trans_head(x_grid, d0)
-            o = self.mlp(pooled_features([d0, x_grid, u], T))
+            feats = pooled_features([d0, x_grid, u], T)
+            if cfg.local_head:
+                feats = jnp.concatenate([feats, self._local_features(trans, trans_idx, enc["x_t"], x_next, u)], -1)
+            o = self.mlp(feats, update_stats)
             R = cfg.rot_bins
             rot = o[:, : 3 * R].reshape(b, 3, R)
             grip = o[:, 3 * R: 3 * R + 2]
             coll = o[:, 3 * R + 2: 3 * R + 4]
         else:
-            l2 = self.mlp(pooled_features([d0, x_grid], T))
+            l2 = self.mlp(pooled_features([d0, x_grid], T), update_stats)
         z_t = z_next = None
         if self.distill_proj is not None:
             z_t = self.distill_proj(enc["x_t"].astype(jnp.float32))
             z_next = self.distill_proj(x_next.astype(jnp.float32))
         return PolicyOutputs(trans=trans, rot=rot, grip=grip, coll=coll, l2=l2, x_t=enc["x_t"], x_next=x_next,
                              z_t=z_t, z_next=z_next)
+
+
+    def _local_features(self, trans, trans_idx, x_t, x_next, u) -> jax.Array:
+        """[x_t token, x_{t+1} token, u voxel] at the translation target -> (B, 2 C + C_v) float32. The target is
+        ``trans_idx`` or the heatmap's arg-max (no gradient flows through the choice)."""
+        cfg = self.cfg
+        b, D = trans.shape[0], cfg.D
+        if trans_idx is None:
+            flat = jnp.argmax(jax.lax.stop_gradient(trans).reshape(b, -1), axis=-1)
+            trans_idx = jnp.stack([flat // (D * D), (flat // D) % D, flat % D], axis=-1)
+        idx = jnp.clip(trans_idx.astype(jnp.int32), 0, D - 1)
+        g = idx // cfg.patch
+        tok = (g[:, 0] * cfg.grid + g[:, 1]) * cfg.grid + g[:, 2]  # C-order token index (ObservationEncoder)
+        pick = jax.vmap(lambda x, i: x[i])
+        u_at = jax.vmap(lambda v, i: v[i[0], i[1], i[2]])(u, idx)
+        return jnp.concatenate([pick(x_t, tok), pick(x_next, tok), u_at], -1).astype(jnp.float32)
 
 
 def _check_inputs(cfg: PolicyConfig, rgb, points, valid, proprio, lang_ids, lang_mask) -> None:

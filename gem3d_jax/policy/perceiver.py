@@ -1,4 +1,4 @@
-"""PerceiverIO, used as the policy's latent dynamics model (paper §3.2; PerAct's Perceiver-IO, lineage §2.3).
+"""PerceiverIO, used as the policy's latent dynamics model (paper §3.2; PerAct's Perceiver-IO, docs/PAPER.md §2.3).
 
 Structure (PerAct's ``PerceiverVoxelLangEncoder`` core, re-expressed in Flax NNX):
 

@@ -23,6 +23,7 @@ from gem3d_jax import checkpoint as ckpt_lib
 from gem3d_jax import config as config_lib
 from gem3d_jax import parallel, state_io, train_utils
 from gem3d_jax.policy import data as data_lib
+from gem3d_jax.policy import distill as distill_lib
 from gem3d_jax.policy import train_step as ts_lib
 from gem3d_jax.policy.language import Tokenizer
 from gem3d_jax.policy.model import PolicyModel
@@ -123,6 +124,13 @@ def train(run, *, progress: bool = True, stop_after: int | None = None) -> dict:
 
     table = data_lib.load_transitions(run.data, tok)
     dev = table.device_arrays()
+    if teacher is not None and not cfg.augment:
+        # no augmentation: each frame's teacher tokens are fixed, so the teacher runs once per frame, not per step
+        t0 = time.perf_counter()
+        dev["frames"]["teacher"] = distill_lib.teacher_token_table(*teacher, dev["frames"], cfg.patch)
+        if progress:
+            print(f"teacher tokens of {table.frames['rgb'].shape[0]} frames cached in {time.perf_counter() - t0:.1f} s",
+                  flush=True)
     N = table.num_transitions
     batch_fn = jax.jit(lambda ids: data_lib.make_batch(dev, ids, with_next=cfg.uses_teacher))
 

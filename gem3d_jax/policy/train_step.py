@@ -1,4 +1,4 @@
-"""The policy's loss and jitted train step (paper §3.2, App. A.3; PerAct's SE(3) augmentation, lineage §2.6).
+"""The policy's loss and jitted train step (paper §3.2, App. A.3; PerAct's SE(3) augmentation, docs/PAPER.md §2.6).
 
 One step, all inside ``jax.jit`` (one compile):
   1. key = fold_in(key, state.step); split into augmentation and dropout keys.
@@ -68,9 +68,21 @@ class TrainState:
     opt_state: Any
 
 
+def lr_schedule(cfg: PolicyConfig):
+    """The learning rate as a function of the step: constant ``cfg.lr`` (the paper, PerAct), or a linear warm-up over
+    ``warmup_frac`` of ``total_steps`` followed by a cosine decay to 0 at ``total_steps``."""
+    if cfg.lr_schedule == "constant":
+        return optax.constant_schedule(cfg.lr)
+    warm = int(round(cfg.warmup_frac * cfg.total_steps))
+    return optax.warmup_cosine_decay_schedule(0.0 if warm else cfg.lr, cfg.lr, warm, max(cfg.total_steps, warm + 1),
+                                              end_value=0.0)
+
+
 def make_optimizer(cfg: PolicyConfig) -> optax.GradientTransformation:
-    """AdamW(lr, b1, b2, eps, weight_decay) from the config, after optional global-norm clipping."""
-    tx = optax.adamw(cfg.lr, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay)
+    """AdamW(lr schedule, b1, b2, eps, weight_decay) from the config, after optional global-norm clipping."""
+    # a constant lr stays a float: optax then keeps no schedule count, and older checkpoints' opt_state still fits
+    lr = cfg.lr if cfg.lr_schedule == "constant" else lr_schedule(cfg)
+    tx = optax.adamw(lr, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay)
     if cfg.grad_clip_norm > 0:
         tx = optax.chain(optax.clip_by_global_norm(cfg.grad_clip_norm), tx)
     return tx
@@ -93,8 +105,11 @@ def check_teacher_config(teacher_cfg: Any, cfg: PolicyConfig) -> None:
     fd = getattr(teacher_cfg, "feat_dim", None)
     if fd is not None and fd != cfg.teacher_dim:
         raise ValueError(f"teacher feat_dim={fd} differs from the policy's teacher_dim={cfg.teacher_dim}")
-    tb = np.asarray(getattr(teacher_cfg, "bounds", None), np.float64).reshape(-1)
-    if tb.shape != (6,) or not np.allclose(tb, np.asarray(cfg.bounds, np.float64).reshape(-1), atol=1e-6):
+    try:
+        tb = np.asarray(geo.flat_bounds(getattr(teacher_cfg, "bounds", None)), np.float64)
+    except (TypeError, ValueError):
+        tb = np.full(6, np.nan)
+    if not np.allclose(tb, np.asarray(geo.flat_bounds(cfg.bounds), np.float64), atol=1e-6):
         raise ValueError(f"teacher bounds {tb.tolist()} differ from the policy's {list(cfg.bounds)}")
 
 
@@ -103,7 +118,7 @@ def validate_batch(batch: Mapping[str, Any], cfg: PolicyConfig, *, need_next: bo
 
     ``need_next`` (default: cfg.uses_teacher) requires the next_* keys.
     """
-    need_next = cfg.uses_teacher if need_next is None else need_next
+    need_next = (cfg.uses_teacher and "teacher_tokens" not in batch) if need_next is None else need_next
     sizes: dict[str, int] = {"L": cfg.max_lang_len, "P": cfg.proprio_dim}
     for name, (shape, kind) in BATCH_KEYS.items():
         if name not in batch:
@@ -177,6 +192,40 @@ def _ce(logits: jax.Array, label: jax.Array) -> jax.Array:
     return -jnp.take_along_axis(logp, label[..., None].astype(jnp.int32), axis=-1)[..., 0]
 
 
+def _gauss_weights(d2: jax.Array, sigma: float) -> jax.Array:
+    """Normalised Gaussian weights exp(-d^2 / 2 sigma^2) over the last axis (d2: squared distances in cells)."""
+    w = jnp.exp(-0.5 * d2 / (sigma * sigma))
+    return w / jnp.sum(w, axis=-1, keepdims=True)
+
+
+def trans_soft_ce(logits: jax.Array, idx: jax.Array, sigma: float) -> jax.Array:
+    """CE of the translation heatmap against a Gaussian label of width ``sigma`` voxels around the label voxel.
+
+    logits (B, D, D, D), idx (B, 3) int -> (B,). The target is separable, so it is built per axis (3 x D numbers)
+    and the D^3 product only appears inside the weighted sum of log-probabilities. sigma = 0: the one-hot CE.
+    """
+    b, D = logits.shape[0], logits.shape[-1]
+    flat = logits.reshape(b, -1).astype(jnp.float32)
+    if sigma <= 0:
+        return _ce(flat, geo.flat_voxel_index(idx, D))
+    g = jnp.arange(D, dtype=jnp.float32)
+    w = _gauss_weights((g[None, None, :] - idx[..., None].astype(jnp.float32)) ** 2, sigma)  # (B, 3, D)
+    logp = jax.nn.log_softmax(flat, axis=-1).reshape(b, D, D, D)
+    return -jnp.einsum("bijk,bi,bj,bk->b", logp, w[:, 0], w[:, 1], w[:, 2])
+
+
+def rot_soft_ce(logits: jax.Array, bins: jax.Array, sigma: float) -> jax.Array:
+    """CE of each rotation axis against a circular Gaussian label of width ``sigma`` bins. logits (B, 3, R),
+    bins (B, 3) int -> (B, 3). sigma = 0: the one-hot CE."""
+    if sigma <= 0:
+        return _ce(logits, bins)
+    R = logits.shape[-1]
+    d = jnp.abs(jnp.arange(R)[None, None, :] - bins[..., None]) % R
+    d = jnp.minimum(d, R - d).astype(jnp.float32)
+    w = _gauss_weights(d * d, sigma)
+    return -jnp.sum(w * jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1), axis=-1)
+
+
 def _action_terms(out: PolicyOutputs, labels: lab.ActionLabels, batch: Mapping, cfg: PolicyConfig) -> dict:
     b = labels.grip.shape[0]
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
@@ -184,14 +233,20 @@ def _action_terms(out: PolicyOutputs, labels: lab.ActionLabels, batch: Mapping, 
     if cfg.action_head == "discrete":
         trans_flat = out.trans.reshape(b, -1)
         t_idx = lab.flat_voxel_index(labels.trans_idx, cfg.D)
-        loss_trans = jnp.mean(_ce(trans_flat, t_idx))
-        loss_rot = jnp.mean(jnp.sum(_ce(out.rot, labels.rot_bins), axis=-1))
+        ce_trans = _ce(trans_flat, t_idx)  # one-hot CE: p(label) below, and the loss when sigma = 0
+        ce_rot = _ce(out.rot, labels.rot_bins)  # (B, 3)
+        loss_trans = jnp.mean(trans_soft_ce(out.trans, labels.trans_idx, cfg.trans_label_sigma)
+                              if cfg.trans_label_sigma > 0 else ce_trans)
+        loss_rot = jnp.mean(jnp.sum(rot_soft_ce(out.rot, labels.rot_bins, cfg.rot_label_sigma)
+                                    if cfg.rot_label_sigma > 0 else ce_rot, axis=-1))
         loss_grip = jnp.mean(_ce(out.grip, labels.grip))
         loss_coll = jnp.mean(_ce(out.coll, labels.coll))
         pred = lab.logits_to_labels(out)
         action = (cfg.trans_weight * loss_trans + cfg.rot_weight * loss_rot + cfg.grip_weight * loss_grip
                   + cfg.coll_weight * loss_coll)
-        terms = dict(loss_trans=loss_trans, loss_rot=loss_rot, loss_grip=loss_grip, loss_coll=loss_coll)
+        # the probability each head gives its label (diagnostics: how far the D^3-way heatmap is from its prior 1/D^3)
+        terms = dict(loss_trans=loss_trans, loss_rot=loss_rot, loss_grip=loss_grip, loss_coll=loss_coll,
+                     p_trans=jnp.mean(jnp.exp(-ce_trans)), p_rot=jnp.mean(jnp.exp(-ce_rot)))
     else:
         target = lab.encode_l2_target(batch["action_pos"], batch["action_quat"], batch["action_grip"],
                                       batch["action_coll"], cfg.bounds_array)
@@ -231,10 +286,11 @@ def compute_loss(params, rest, teacher_state, batch: Mapping[str, jax.Array], ke
         aug_ok = jnp.ones((batch["points"].shape[0],), bool)
     labels = lab.encode_action(batch["action_pos"], batch["action_quat"], batch["action_grip"], batch["action_coll"],
                                cfg.bounds_array, cfg.D, cfg.rot_res_deg)
-    model = nnx.merge(graphdef, params, rest)
+    model = nnx.merge(graphdef, params, rest, copy=True)  # copy: fresh Variables of this trace (running stats mutate)
     use_dropout = cfg.input_dropout > 0 or cfg.attn_dropout > 0
     out = model(batch["rgb"], batch["points"], batch["valid"], batch["proprio"], batch["lang_ids"],
-                batch["lang_mask"], key=key_drop if use_dropout else None)
+                batch["lang_mask"], key=key_drop if use_dropout else None,
+                trans_idx=labels.trans_idx if cfg.local_head else None, update_stats=True)
     _, _, new_rest = nnx.split(model, nnx.Param, ...)
     metrics = _action_terms(out, labels, batch, cfg)
     lam = distill_lambda(step, cfg.total_steps, cfg.lambda_schedule)
@@ -243,19 +299,25 @@ def compute_loss(params, rest, teacher_state, batch: Mapping[str, jax.Array], ke
     if cfg.uses_teacher:
         if teacher_graphdef is None or teacher_state is None:
             raise ValueError(f"distill={cfg.distill!r} needs a teacher (graphdef, state)")
-        teacher = nnx.merge(teacher_graphdef, jax.lax.stop_gradient(teacher_state))
-        if with_next:
-            rgb = jnp.concatenate([batch["rgb"], batch["next_rgb"]], axis=0)
-            pts = jnp.concatenate([batch["points"], batch["next_points"]], axis=0)
-            val = jnp.concatenate([batch["valid"], batch["next_valid"]], axis=0)
-        else:
-            rgb, pts, val = batch["rgb"], batch["points"], batch["valid"]
-        F, _ = teacher(rgb, pts, val)
-        if F.shape[1:] != (cfg.D,) * 3 + (cfg.teacher_dim,):
-            raise ValueError(f"teacher volume is {tuple(F.shape[1:])}, the policy expects "
-                             f"{(cfg.D,) * 3 + (cfg.teacher_dim,)} (PolicyConfig.D / teacher_dim)")
-        ref = jax.lax.stop_gradient(teacher_tokens(F.astype(jnp.float32), cfg.patch))
         b = batch["rgb"].shape[0]
+        if "teacher_tokens" in batch:  # cached per frame (no augmentation): the teacher need not run
+            if cfg.augment:
+                raise ValueError("cached teacher tokens are only valid without SE(3) augmentation")
+            parts = [batch["teacher_tokens"]] + ([batch["next_teacher_tokens"]] if with_next else [])
+            ref = jax.lax.stop_gradient(jnp.concatenate(parts, axis=0).astype(jnp.float32))
+        else:
+            teacher = nnx.merge(teacher_graphdef, jax.lax.stop_gradient(teacher_state))
+            if with_next:
+                rgb = jnp.concatenate([batch["rgb"], batch["next_rgb"]], axis=0)
+                pts = jnp.concatenate([batch["points"], batch["next_points"]], axis=0)
+                val = jnp.concatenate([batch["valid"], batch["next_valid"]], axis=0)
+            else:
+                rgb, pts, val = batch["rgb"], batch["points"], batch["valid"]
+            F, _ = teacher(rgb, pts, val)
+            if F.shape[1:] != (cfg.D,) * 3 + (cfg.teacher_dim,):
+                raise ValueError(f"teacher volume is {tuple(F.shape[1:])}, the policy expects "
+                                 f"{(cfg.D,) * 3 + (cfg.teacher_dim,)} (PolicyConfig.D / teacher_dim)")
+            ref = jax.lax.stop_gradient(teacher_tokens(F.astype(jnp.float32), cfg.patch))
         if with_next:
             dist = distill_terms(out.z_t, ref[:b], out.z_next, ref[b:])
         else:
@@ -263,6 +325,17 @@ def compute_loss(params, rest, teacher_state, batch: Mapping[str, jax.Array], ke
     loss = metrics["loss_action"] + lam * dist["distill"]
     metrics.update(dist, loss=loss, distill_lambda=lam, aug_ok=jnp.mean(aug_ok.astype(jnp.float32)))
     return loss, (metrics, new_rest)
+
+
+def module_grad_norms(grads) -> dict:
+    """Gradient norm per module of the policy: each top-level module (``gnorm/perceiver``, ``gnorm/trans_head``, ...)
+    and each part of the encoder (``gnorm/encoder.volume``, ``gnorm/encoder.pos``, ...)."""
+    out = {}
+    for name, sub in grads.items():
+        out[f"gnorm/{name}"] = optax.global_norm(sub)
+        if name == "encoder" and hasattr(sub, "items"):
+            out.update({f"gnorm/encoder.{k}": optax.global_norm(v) for k, v in sub.items()})
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- step factory
@@ -306,7 +379,9 @@ def make_train_step(graphdef: nnx.GraphDef, cfg: PolicyConfig,
         p_flat = optax.apply_updates(p_flat, updates)
         params = unravel(p_flat)
         metrics.update(grad_norm=optax.global_norm(g_flat), param_norm=optax.global_norm(p_flat),
-                       update_norm=optax.global_norm(updates), lr=jnp.asarray(cfg.lr, jnp.float32))
+                       update_norm=optax.global_norm(updates),
+                       lr=jnp.asarray(lr_schedule(cfg)(ts.step), jnp.float32))
+        metrics.update(module_grad_norms(grads))
         return TrainState(step=ts.step + 1, params=params, rest=new_rest, opt_state=opt_state), metrics
 
     jitted = jax.jit(pure, donate_argnums=(0,) if donate else ())

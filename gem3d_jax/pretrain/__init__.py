@@ -1,47 +1,37 @@
 """GEM3D pretraining (paper §3.1): the model (extractor -> seeds -> Snowflake points -> Gaussians), its losses,
-functional train steps and the ManiGaussian-style reconstruction baseline."""
+functional train steps and the ManiGaussian-style reconstruction baseline.
+
+Modules: ``config`` (the model's dataclasses; no jax), ``extractor``, ``reconstruction``, ``gaussian_head``,
+``model`` (``GEM3D``), ``losses``, ``baseline``, ``data``, ``train``, ``evaluate``. The names below are re-exported
+lazily (each module is imported on first use), so that ``gem3d_jax.pretrain.config`` can be read without jax.
+"""
 
 from __future__ import annotations
 
-from gem3d_jax.pretrain.baseline import BaselineConfig, ManiGaussianBaseline, baseline_loss, pick_one_view
-from gem3d_jax.pretrain.losses import (
-    TrainState,
-    chamfer_loss,
-    focal_photometric_loss,
-    init_train_state,
-    make_train_step,
-    mse,
-    pretrain_loss,
-    psnr,
-    render_enabled,
-    render_views,
-    repeats_at,
-    select_views,
-    ssim,
-    supervision_view_mask,
-    validate_batch,
-    vmap_render,
-)
-from gem3d_jax.pretrain.model import (
-    GEM3D,
-    Encoder2DConfig,
-    Extractor3D,
-    Extractor3DConfig,
-    GaussianConfig,
-    GaussianHead,
-    GEM3DConfig,
-    LossConfig,
-    PointDecoder,
-    ReconstructorConfig,
-    SeedGenerator,
-    trainable_filter,
-)
+import importlib
 
-__all__ = [
-    "GEM3DConfig", "Encoder2DConfig", "Extractor3DConfig", "ReconstructorConfig", "GaussianConfig", "LossConfig",
-    "GEM3D", "Extractor3D", "SeedGenerator", "PointDecoder", "GaussianHead", "trainable_filter",
-    "chamfer_loss", "focal_photometric_loss", "mse", "psnr", "ssim", "render_views", "vmap_render", "pretrain_loss",
-    "validate_batch", "supervision_view_mask", "select_views", "render_enabled", "repeats_at",
-    "TrainState", "init_train_state", "make_train_step",
-    "BaselineConfig", "ManiGaussianBaseline", "baseline_loss", "pick_one_view",
-]
+_EXPORTS: dict[str, tuple[str, ...]] = {
+    "baseline": ("BaselineConfig", "ManiGaussianBaseline", "baseline_loss", "pick_one_view"),
+    "config": ("Encoder2DConfig", "Extractor3DConfig", "GaussianConfig", "GEM3DConfig", "LossConfig",
+               "ReconstructorConfig"),
+    "losses": ("TrainState", "chamfer_loss", "focal_photometric_loss", "init_train_state", "make_train_step", "mse",
+               "pretrain_loss", "render_enabled", "render_views", "repeats_at", "select_views",
+               "supervision_view_mask", "validate_batch", "vmap_render"),
+    "model": ("GEM3D", "Extractor3D", "GaussianHead", "PointDecoder", "SeedGenerator", "trainable_filter"),
+}
+_MODULE_OF = {name: mod for mod, names in _EXPORTS.items() for name in names}
+
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name: str):
+    mod = _MODULE_OF.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_MODULE_OF))

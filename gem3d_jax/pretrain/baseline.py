@@ -1,4 +1,4 @@
-"""ManiGaussian-style reconstruction baseline for the paper's Table 5 (lineage §3, §9.2 item 6).
+"""ManiGaussian-style reconstruction baseline for the paper's Table 5 (docs/PAPER.md §3).
 
 Same ``Extractor3D`` (U-Net volume F) as GEM3D; one Gaussian per point of the input view's cropped, FPS'd cloud
 (the extractor's ``aux['points']``, N = fps_sample_num), centre = point + a predicted, unbounded offset;
@@ -21,9 +21,12 @@ import numpy as np
 from flax import nnx
 
 from gem3d_jax import geometry as geo
+from gem3d_jax.metrics import mean_psnr, ssim
 from gem3d_jax.nn.dinov2 import DinoV2ViTS14
-from gem3d_jax.pretrain.losses import mse, psnr, render_views, ssim
-from gem3d_jax.pretrain.model import Extractor3D, Extractor3DConfig, GaussianConfig, GaussianHead
+from gem3d_jax.pretrain.losses import mse, render_views
+from gem3d_jax.pretrain.config import Extractor3DConfig, GaussianConfig, GEM3DConfig
+from gem3d_jax.pretrain.extractor import Extractor3D
+from gem3d_jax.pretrain.gaussian_head import GaussianHead
 
 __all__ = ["BaselineConfig", "ManiGaussianBaseline", "baseline_loss", "pick_one_view"]
 
@@ -61,8 +64,6 @@ class BaselineConfig:
 
     @classmethod
     def tiny(cls) -> "BaselineConfig":
-        from gem3d_jax.pretrain.model import GEM3DConfig
-
         return cls.from_gem3d(GEM3DConfig.tiny())
 
 
@@ -119,7 +120,7 @@ def baseline_loss(model: ManiGaussianBaseline, batch: Mapping[str, jax.Array], *
     loss = mse(pred, tgt, pmask)
     metrics: dict[str, Any] = dict(loss=loss, mse=loss, num_empty=out["aux"]["num_empty"])
     fp = jax.lax.stop_gradient(pred).reshape(-1, hs, ws, 3)
-    metrics["psnr"] = psnr(fp, tgt.reshape(-1, hs, ws, 3), pmask.reshape(-1, hs, ws))
+    metrics["psnr"] = mean_psnr(fp, tgt.reshape(-1, hs, ws, 3), pmask.reshape(-1, hs, ws))
     if cfg.log_ssim and hs >= 11 and ws >= 11:
         s = ssim(fp, tgt.reshape(-1, hs, ws, 3))
         metrics["ssim"] = jnp.sum(s * ok) / jnp.maximum(jnp.sum(ok), 1)

@@ -14,7 +14,6 @@ Gaussians. We report
 
 from __future__ import annotations
 
-import functools
 import os
 
 import jax
@@ -120,9 +119,8 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
 
     psnr_full = np.asarray(metrics_lib.psnr(jnp.asarray(renders), jnp.asarray(gts)))  # (F, V)
     # PSNR over the pixels that see the workspace (the Gaussians cannot reproduce the floor outside the bounds)
-    err = ((renders - gts) ** 2).mean(-1)
-    mse_in = (err * masks_px).sum((-1, -2)) / np.maximum(masks_px.sum((-1, -2)), 1)
-    psnr = -10.0 * np.log10(np.maximum(mse_in, 1e-10))
+    psnr = np.asarray(metrics_lib.psnr(jnp.asarray(renders), jnp.asarray(gts), mask=jnp.asarray(masks_px),
+                                       min_mse=1e-10))  # (F, V)
     ssim = np.asarray(metrics_lib.ssim(jnp.asarray(renders), jnp.asarray(gts))) if hs >= 11 else np.full_like(psnr, np.nan)
     diag = np.diag(cross)
     pairs_ok = float("nan")

@@ -32,15 +32,14 @@ import numpy as np
 import optax
 from flax import nnx, struct
 
-from envs.cameras import Rig
+from gem3d_jax.geometry.camera import Rig
 from gem3d_jax import geometry as geo
+from gem3d_jax.metrics import mean_psnr, ssim
 
 __all__ = [
     "chamfer_loss",
     "focal_photometric_loss",
     "mse",
-    "psnr",
-    "ssim",
     "render_views",
     "vmap_render",
     "pretrain_loss",
@@ -108,7 +107,7 @@ def focal_photometric_loss(pred: jax.Array, target: jax.Array, gamma: float, mas
 
     pred, target: (..., H, W, 3). mask: None, (...,) per image, or (..., H, W) per pixel (bool).
     gamma: Python float >= 0; gamma = 0 gives exactly the plain MSE (the paper's 'w/o focal'). Our interpretation
-    of the paper's focal loss (DESIGN.md, lineage §7): errors near the image's worst get full weight, small errors
+    of the paper's focal loss (docs/PAPER.md §7): errors near the image's worst get full weight, small errors
     are down-weighted, so hard (dynamic, ambiguous) regions dominate.
     """
     if gamma < 0:
@@ -129,47 +128,6 @@ def focal_photometric_loss(pred: jax.Array, target: jax.Array, gamma: float, mas
 def mse(pred: jax.Array, target: jax.Array, mask: jax.Array | None = None) -> jax.Array:
     """Mean squared error over valid pixels and channels (mask as in ``focal_photometric_loss``)."""
     return focal_photometric_loss(pred, target, 0.0, mask)
-
-
-def psnr(pred: jax.Array, target: jax.Array, mask: jax.Array | None = None) -> jax.Array:
-    """Mean over images of -10 log10(MSE_image) (dynamic range 1). pred/target (N, H, W, 3); mask: None, (N,) images
-    or (N, H, W) pixels. Images without a valid pixel are left out."""
-    m = _pixel_mask(pred.shape, mask)
-    se = jnp.sum((pred - target) ** 2 * m, axis=(-3, -2, -1))
-    cnt = jnp.sum(jnp.broadcast_to(m, pred.shape), axis=(-3, -2, -1))
-    img_ok = cnt > 0
-    p = -10.0 * jnp.log10(jnp.maximum(se / jnp.maximum(cnt, 1.0), 1e-10))
-    return jnp.sum(jnp.where(img_ok, p, 0.0)) / jnp.maximum(jnp.sum(img_ok), 1)
-
-
-def _gauss_matrix(n: int, size: int = 11, sigma: float = 1.5) -> np.ndarray:
-    g = np.exp(-0.5 * ((np.arange(size) - (size - 1) / 2) / sigma) ** 2)
-    g /= g.sum()
-    out = np.zeros((n - size + 1, n), np.float32)
-    for i in range(n - size + 1):
-        out[i, i:i + size] = g
-    return out
-
-
-def ssim(pred: jax.Array, target: jax.Array) -> jax.Array:
-    """Per-image SSIM (11-tap Gaussian, sigma 1.5, 'valid' window, K1 0.01, K2 0.03, range 1; the dm-pix /
-    tf.image.ssim recipe), averaged over channels. pred/target (N, H, W, 3) with H, W >= 11 -> (N,). Metric only."""
-    h, w = pred.shape[-3], pred.shape[-2]
-    if h < 11 or w < 11:
-        raise ValueError(f"ssim needs images of at least 11 x 11 pixels, got {h} x {w}")
-    gh, gw = jnp.asarray(_gauss_matrix(h)), jnp.asarray(_gauss_matrix(w))
-    hp = jax.lax.Precision.HIGHEST
-
-    def blur(x):
-        return jnp.einsum("ih,nhwc,jw->nijc", gh, x, gw, precision=hp)
-
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
-    mx, my = blur(pred), blur(target)
-    sxx = blur(pred * pred) - mx * mx
-    syy = blur(target * target) - my * my
-    sxy = blur(pred * target) - mx * my
-    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
-    return jnp.mean(s, axis=(-3, -2, -1))
 
 
 def render_views(render_fn: RenderFn, gaussians, K: jax.Array, cam2world: jax.Array, height: int, width: int,
@@ -297,7 +255,8 @@ def pretrain_loss(model, batch: Mapping[str, jax.Array], *, render_fn: RenderFn 
         flat_p = jax.lax.stop_gradient(pred).reshape(-1, hs, ws, 3)
         flat_t = tgt.reshape(-1, hs, ws, 3)
         flat_m = pmask.reshape(-1, hs, ws)
-        metrics.update(rend=rend, mse=mse(jax.lax.stop_gradient(pred), tgt, pmask), psnr=psnr(flat_p, flat_t, flat_m))
+        metrics.update(rend=rend, mse=mse(jax.lax.stop_gradient(pred), tgt, pmask),
+                       psnr=mean_psnr(flat_p, flat_t, flat_m))
         if lc.log_ssim and hs >= 11 and ws >= 11:
             s = ssim(flat_p, flat_t)
             vm = vmask.reshape(-1).astype(jnp.float32)

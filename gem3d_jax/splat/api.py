@@ -1,8 +1,11 @@
-"""The public entry point: ``render(gaussians, rig, height, width, background)``."""
+"""The public entry point: ``render(gaussians, rig, height, width, background)``, and the choice of the raster
+backend (``resolve_backend``: the Pallas GPU kernel where a probe render shows it works, else the tiled XLA path)."""
 
 from __future__ import annotations
 
 import math
+import threading
+import warnings
 from functools import partial
 from typing import Sequence
 
@@ -10,17 +13,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.cameras import Rig, validate_resolution
-from gem3d_jax.splat import binning, pallas_gpu, tiled
+from gem3d_jax.geometry.camera import Rig, validate_resolution
+from gem3d_jax.splat import binning, pallas_gpu, raster, tiled
 from gem3d_jax.splat.dense import render_dense
 from gem3d_jax.splat.projection import Projected, project
-from gem3d_jax.splat.types import Gaussians, SplatOutput
+from gem3d_jax.splat.types import Gaussians, RasterConfig, SplatOutput
 
 BACKENDS = ("auto", "tiled", "pallas", "dense")
 TILE_SIZES = (4, 8, 16, 32)
-
-# Number of times the jitted renderer body has been traced (tests use it to check for recompilation).
-TRACE_COUNT = 0
 
 
 def _validate(gaussians: Gaussians, rig: Rig, height, width, background, backend, tile_size, tile_capacity,
@@ -85,18 +85,26 @@ def resolve_backend(backend: str = "auto", *, interpret: bool = False, chunk: in
             if err is None:
                 return "pallas"
             if warn:
-                pallas_gpu.warn_fallback(err)
+                _warn_fallback(err)
         return "tiled"
     if jax.default_backend() != "gpu":
         if backend == "pallas" and warn:
-            pallas_gpu.warn_fallback(f"no GPU (platform {jax.default_backend()!r}); pass interpret=True to emulate")
+            _warn_fallback(f"no GPU (platform {jax.default_backend()!r}); pass interpret=True to emulate")
         return "tiled"
-    err = pallas_gpu.probe(chunk=chunk, num_warps=num_warps, tile_size=tile_size)
+    err = probe_pallas(chunk=chunk, num_warps=num_warps, tile_size=tile_size)
     if err is None:
         return "pallas"
     if warn:
-        pallas_gpu.warn_fallback(err)
+        _warn_fallback(err)
     return "tiled"
+
+
+def _warn_fallback(reason: str) -> None:
+    warnings.warn(
+        f"gem3d_jax.splat: the Pallas GPU kernel is unavailable ({reason}); using the tiled XLA path instead",
+        RuntimeWarning,
+        stacklevel=3,
+    )
 
 
 def render(
@@ -124,7 +132,7 @@ def render(
         opacities (N,), colors (N, 3) RGB or (N, K, 3) SH (K = 1, 4). Leading batch axes (B, ...) on every
         field render B scenes; this gives the same result as ``jax.vmap(render)`` and is faster on GPU (the
         whole batch is binned with one flat sort and rasterised in one kernel launch).
-    rig: ``envs.cameras.Rig`` with K (V, 3, 3) and cam2world (V, 4, 4) (OpenCV axes, pixel centres at
+    rig: ``gem3d_jax.geometry.Rig`` with K (V, 3, 3) and cam2world (V, 4, 4) (OpenCV axes, pixel centres at
         (j + 0.5, i + 0.5)); or (B, V, ...) for one rig per scene.
     height, width: image size in pixels (static). background: scalar or (3,) RGB added as T_final * bg.
     backend: 'auto' (Pallas GPU kernel where it works, else tiled XLA), 'tiled', 'pallas' or 'dense' (the
@@ -206,8 +214,6 @@ def render_resolved(gaussians, rig, height, width, background, *, backend, **sta
 def _render_batch(gaussians, K, cam2world, bg, *, height, width, backend, tile_capacity, max_intersections,
                   near_plane, far_plane, eps2d, radius_clip, tile_size, chunk, num_warps, interpret) -> SplatOutput:
     """B scenes: gaussians fields (B, N, ...), K (B, V, 3, 3), cam2world (B, V, 4, 4), bg (B, 3)."""
-    global TRACE_COUNT
-    TRACE_COUNT += 1
     popts = dict(near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, radius_clip=radius_clip)
     if backend == "dense":
         dense = lambda g, k, c, b: render_dense(g, k, c, height, width, b, **popts)  # noqa: E731
@@ -227,10 +233,9 @@ def _render_batch(gaussians, K, cam2world, bg, *, height, width, backend, tile_c
     )
     bins = binning.bin_gaussians(proj, height, width, tile_size=tile_size, tile_capacity=tile_capacity,
                                  max_intersections=cap_total)
-    cfg = tiled.RasterConfig(tiles_x=tiles_x, tiles_y=tiles_y, tile_size=tile_size, capacity=tile_capacity,
-                             chunk=chunk, backend="pallas" if backend == "pallas" else "xla", interpret=interpret,
-                             num_warps=num_warps)
-    C, D, T = tiled.raster(cfg, bins.feats, bins.start, bins.count, bins.tile_of)
+    cfg = RasterConfig(tiles_x=tiles_x, tiles_y=tiles_y, tile_size=tile_size, capacity=tile_capacity, chunk=chunk,
+                       backend="pallas" if backend == "pallas" else "xla", interpret=interpret, num_warps=num_warps)
+    C, D, T = raster.raster(cfg, bins.feats, bins.start, bins.count, bins.tile_of)
     C = tiled.tiles_to_images(jnp.moveaxis(C, 0, -1), B * V, cfg, height, width)
     D = tiled.tiles_to_images(D, B * V, cfg, height, width)
     T = tiled.tiles_to_images(T, B * V, cfg, height, width)
@@ -239,3 +244,83 @@ def _render_batch(gaussians, K, cam2world, bg, *, height, width, backend, tile_c
     rgb = C + T[..., None] * bg[:, None, None, None, :]
     return SplatOutput(rgb=rgb, alpha=1.0 - T, depth=D, overflow=split(bins.overflow),
                        max_tile_count=split(bins.max_count), num_intersections=split(bins.wanted))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Availability of the Pallas kernel: compile and run it once on a tiny problem and compare with the XLA path.
+
+_PROBE_CACHE: dict[tuple, str | None] = {}
+
+
+def _probe_problem():
+    """A tiny, fixed, dense two-tile problem (one 32x16 view), built in numpy."""
+    rng = np.random.default_rng(0)
+    n = 96
+    means = np.stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.15, 0.15, n), rng.uniform(-0.2, 0.2, n)], -1)
+    q = rng.normal(size=(n, 4))
+    g = Gaussians(
+        means=jnp.asarray(means, jnp.float32),
+        quats=jnp.asarray(q / np.linalg.norm(q, axis=-1, keepdims=True), jnp.float32),
+        scales=jnp.asarray(rng.uniform(0.01, 0.05, (n, 3)), jnp.float32),
+        opacities=jnp.asarray(rng.uniform(0.2, 0.9, n), jnp.float32),
+        colors=jnp.asarray(rng.uniform(0, 1, (n, 3)), jnp.float32),
+    )
+    K = np.array([[[40.0, 0, 16.0], [0, 40.0, 8.0], [0, 0, 1]]], np.float32)
+    c2w = np.eye(4, dtype=np.float32)[None].copy()
+    c2w[0, 2, 3] = -1.0  # camera at z = -1 looking along +z at the origin
+    return g, jnp.asarray(K), jnp.asarray(c2w)
+
+
+def probe_pallas(chunk: int = 4, num_warps: int = 8, tile_size: int = 16, interpret: bool = False) -> str | None:
+    """Compiles and runs the kernels (forward and backward) on a tiny problem and compares them with the XLA
+    path. Returns None if they work, else the reason (a string). Cached per configuration and platform."""
+    key = (chunk, num_warps, tile_size, interpret, jax.default_backend())
+    if key in _PROBE_CACHE:
+        return _PROBE_CACHE[key]
+    err = pallas_gpu.import_error()
+    if err is None:
+        # In a fresh thread: JAX's trace state is per thread, so the probe compiles and runs eagerly even when
+        # ``render`` is being traced under the caller's jit / vmap / grad.
+        box: list = []
+
+        def work():
+            try:
+                box.append(_run_probe(chunk, num_warps, tile_size, interpret))
+            except Exception as e:  # lowering / compile / runtime failure of the kernel
+                msg = str(e).strip().splitlines()
+                box.append(f"{type(e).__name__}: {msg[0][:300] if msg else ''}")
+
+        t = threading.Thread(target=work, name="splat-pallas-probe")
+        t.start()
+        t.join()
+        err = box[0] if box else "probe thread died"
+    _PROBE_CACHE[key] = err
+    return err
+
+
+def _run_probe(chunk, num_warps, tile_size, interpret) -> str | None:
+    g, K, c2w = _probe_problem()
+    rig = Rig(K=K, cam2world=c2w)
+    opts = dict(tile_capacity=128, max_intersections=None, near_plane=0.01, far_plane=1e10, eps2d=0.3,
+                radius_clip=0.0, tile_size=tile_size, chunk=chunk, num_warps=num_warps, interpret=interpret)
+
+    def loss(gs, backend):
+        out = render_resolved(gs, rig, 16, 32, (0.1, 0.2, 0.3), backend=backend, **opts)
+        w = jnp.linspace(0.5, 1.5, out.rgb.size).reshape(out.rgb.shape)
+        return jnp.sum(out.rgb * w) + jnp.sum(out.depth) + jnp.sum(out.alpha), out
+
+    (_, ok), gk = jax.jit(jax.value_and_grad(lambda x: loss(x, "pallas"), has_aux=True))(g)
+    (_, ox), gx = jax.jit(jax.value_and_grad(lambda x: loss(x, "tiled"), has_aux=True))(g)
+    img_err = float(np.max(np.abs(np.asarray(ok.rgb) - np.asarray(ox.rgb))))
+    cover = float(np.mean(np.asarray(ox.alpha) > 0.5))
+    gerr = max(
+        float(np.linalg.norm(np.asarray(a) - np.asarray(b)) / (np.linalg.norm(np.asarray(b)) + 1e-12))
+        for a, b in zip(jax.tree_util.tree_leaves(gk), jax.tree_util.tree_leaves(gx))
+    )
+    if not (np.isfinite(img_err) and img_err < 1e-3):
+        return f"kernel forward disagrees with the XLA path (max |diff| = {img_err:.3g})"
+    if not (np.isfinite(gerr) and gerr < 1e-2):
+        return f"kernel backward disagrees with the XLA path (relative gradient error {gerr:.3g})"
+    if cover < 0.2:  # the probe scene must exercise compositing
+        return f"probe scene too sparse (coverage {cover:.2f})"
+    return None

@@ -1,4 +1,4 @@
-"""Pallas (Triton backend) kernels for the tile rasteriser, behind ``tiled.raster``'s custom VJP.
+"""Pallas (Triton backend) kernels for the tile rasteriser, behind ``raster.raster``'s custom VJP.
 
 One program per 16x16 tile (grid = (G,)), its 256 pixels as one vector (8 warps: one pixel per thread, as in
 gsplat). The program walks its tile's contiguous slice of the sorted intersection table in chunks of B
@@ -14,19 +14,16 @@ tile: no atomics, deterministic) into a zero-initialised buffer (``input_output_
 Why Triton: it is the Pallas GPU backend that lowers data-dependent scalar loads, dynamic-length loops and
 ``cumsum`` (``tt.scan``) directly; it is deprecated from jax 0.11 in favour of Mosaic GPU but still shipped,
 and Mosaic GPU has no cumsum yet. Every failure (no Pallas, no Triton, lowering or compile errors, wrong
-numbers) is caught by ``probe`` on a tiny problem, and ``render`` then falls back to the XLA path with a
+numbers) is caught by ``api.probe_pallas`` on a tiny problem, and ``render`` then falls back to the XLA path with a
 warning. The kernels also run under ``interpret=True`` on CPU, where the tests compare them with the XLA path.
 """
 
 from __future__ import annotations
 
 import functools
-import threading
-import warnings
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 
 from gem3d_jax.splat import composite
@@ -129,7 +126,7 @@ def _bwd_kernel(start_ref, count_ref, feat_ref, ct_ref, zeros_ref, out_ref, *, c
 
 
 def raster_fwd(cfg, feats, start, count):
-    """Pallas forward: same contract as ``tiled._fwd_xla``."""
+    """Pallas forward: same contract as ``tiled.raster_fwd``."""
     G, P = start.shape[0], cfg.tile_size**2
     out_shape = (
         jax.ShapeDtypeStruct((3, G, P), jnp.float32),
@@ -160,97 +157,3 @@ def raster_bwd(cfg, feats, start, count, cot):
         compiler_params=_compiler_params(cfg),
         name="splat_raster_bwd",
     )(start, count, feats, ct, zeros)
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Availability probe: compile and run the kernels once on a tiny problem and compare with the XLA path.
-
-_PROBE_CACHE: dict[tuple, str | None] = {}
-
-
-def _probe_problem():
-    """A tiny, fixed, dense two-tile problem (one 32x16 view), built in numpy."""
-    from gem3d_jax.splat.types import Gaussians
-
-    rng = np.random.default_rng(0)
-    n = 96
-    means = np.stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.15, 0.15, n), rng.uniform(-0.2, 0.2, n)], -1)
-    q = rng.normal(size=(n, 4))
-    g = Gaussians(
-        means=jnp.asarray(means, jnp.float32),
-        quats=jnp.asarray(q / np.linalg.norm(q, axis=-1, keepdims=True), jnp.float32),
-        scales=jnp.asarray(rng.uniform(0.01, 0.05, (n, 3)), jnp.float32),
-        opacities=jnp.asarray(rng.uniform(0.2, 0.9, n), jnp.float32),
-        colors=jnp.asarray(rng.uniform(0, 1, (n, 3)), jnp.float32),
-    )
-    K = np.array([[[40.0, 0, 16.0], [0, 40.0, 8.0], [0, 0, 1]]], np.float32)
-    c2w = np.eye(4, dtype=np.float32)[None].copy()
-    c2w[0, 2, 3] = -1.0  # camera at z = -1 looking along +z at the origin
-    return g, jnp.asarray(K), jnp.asarray(c2w)
-
-
-def probe(chunk: int = 4, num_warps: int = 8, tile_size: int = 16, interpret: bool = False) -> str | None:
-    """Compiles and runs the kernels (forward and backward) on a tiny problem and compares them with the XLA
-    path. Returns None if they work, else the reason (a string). Cached per configuration and platform."""
-    key = (chunk, num_warps, tile_size, interpret, jax.default_backend())
-    if key in _PROBE_CACHE:
-        return _PROBE_CACHE[key]
-    err = import_error()
-    if err is None:
-        # In a fresh thread: JAX's trace state is per thread, so the probe compiles and runs eagerly even when
-        # ``render`` is being traced under the caller's jit / vmap / grad.
-        box: list = []
-
-        def work():
-            try:
-                box.append(_run_probe(chunk, num_warps, tile_size, interpret))
-            except Exception as e:  # lowering / compile / runtime failure of the kernel
-                msg = str(e).strip().splitlines()
-                box.append(f"{type(e).__name__}: {msg[0][:300] if msg else ''}")
-
-        t = threading.Thread(target=work, name="splat-pallas-probe")
-        t.start()
-        t.join()
-        err = box[0] if box else "probe thread died"
-    _PROBE_CACHE[key] = err
-    return err
-
-
-def _run_probe(chunk, num_warps, tile_size, interpret) -> str | None:
-    from gem3d_jax.splat import api
-
-    g, K, c2w = _probe_problem()
-    from envs.cameras import Rig
-
-    rig = Rig(K=K, cam2world=c2w)
-    opts = dict(tile_capacity=128, max_intersections=None, near_plane=0.01, far_plane=1e10, eps2d=0.3,
-                radius_clip=0.0, tile_size=tile_size, chunk=chunk, num_warps=num_warps, interpret=interpret)
-
-    def loss(gs, backend):
-        out = api.render_resolved(gs, rig, 16, 32, (0.1, 0.2, 0.3), backend=backend, **opts)
-        w = jnp.linspace(0.5, 1.5, out.rgb.size).reshape(out.rgb.shape)
-        return jnp.sum(out.rgb * w) + jnp.sum(out.depth) + jnp.sum(out.alpha), out
-
-    (_, ok), gk = jax.jit(jax.value_and_grad(lambda x: loss(x, "pallas"), has_aux=True))(g)
-    (_, ox), gx = jax.jit(jax.value_and_grad(lambda x: loss(x, "tiled"), has_aux=True))(g)
-    img_err = float(np.max(np.abs(np.asarray(ok.rgb) - np.asarray(ox.rgb))))
-    cover = float(np.mean(np.asarray(ox.alpha) > 0.5))
-    gerr = max(
-        float(np.linalg.norm(np.asarray(a) - np.asarray(b)) / (np.linalg.norm(np.asarray(b)) + 1e-12))
-        for a, b in zip(jax.tree_util.tree_leaves(gk), jax.tree_util.tree_leaves(gx))
-    )
-    if not (np.isfinite(img_err) and img_err < 1e-3):
-        return f"kernel forward disagrees with the XLA path (max |diff| = {img_err:.3g})"
-    if not (np.isfinite(gerr) and gerr < 1e-2):
-        return f"kernel backward disagrees with the XLA path (relative gradient error {gerr:.3g})"
-    if cover < 0.2:  # the probe scene must exercise compositing
-        return f"probe scene too sparse (coverage {cover:.2f})"
-    return None
-
-
-def warn_fallback(reason: str) -> None:
-    warnings.warn(
-        f"gem3d_jax.splat: the Pallas GPU kernel is unavailable ({reason}); using the tiled XLA path instead",
-        RuntimeWarning,
-        stacklevel=3,
-    )

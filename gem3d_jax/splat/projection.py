@@ -1,6 +1,6 @@
 """EWA projection of 3D Gaussians into pinhole cameras (the maths of gsplat's fully fused projection).
 
-For each (view, Gaussian): the centre goes to camera space (OpenCV axes, ``envs.cameras``), Gaussians with
+For each (view, Gaussian): the centre goes to camera space (OpenCV axes, ``geometry.camera``), Gaussians with
 z outside [near, far] are culled, the 3D covariance R S S^T R^T is pushed through the perspective Jacobian
 J = [[fx/z, 0, -fx tx/z^2], [0, fy/z, -fy ty/z^2]] where (tx/z, ty/z) is (x/z, y/z) clamped to the image
 frustum plus 30 % of the half field of view on each side (gsplat's clamp; the 2D mean uses the unclamped
@@ -20,6 +20,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from gem3d_jax.geometry.quaternion import quat_to_mat
 from gem3d_jax.splat.types import ALPHA_THRESHOLD, GAUSSIAN_EXTEND, SH_C0, SH_C1, Gaussians
 
 
@@ -35,18 +36,6 @@ class Projected(NamedTuple):
     feats: jax.Array
     radius: jax.Array
     valid: jax.Array
-
-
-def quat_to_rotmat(quats: jax.Array) -> jax.Array:
-    """(..., 4) quaternions (w, x, y, z), normalised here, -> (..., 3, 3) rotation matrices."""
-    q = quats / jnp.sqrt(jnp.sum(quats * quats, axis=-1, keepdims=True))
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
 def _matmul(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -78,7 +67,7 @@ def project(
     """Projects N Gaussians of one scene into V cameras.
 
     gaussians: one scene (means (N, 3) world metres, ...; see ``Gaussians``).
-    K: (V, 3, 3) intrinsics in pixels; cam2world: (V, 4, 4) OpenCV poses (``envs.cameras.Rig``).
+    K: (V, 3, 3) intrinsics in pixels; cam2world: (V, 4, 4) OpenCV poses (``gem3d_jax.geometry.Rig``).
     Returns ``Projected`` (feats (10, V, N), radius (2, V, N), valid (V, N)); dtype follows ``means``.
     """
     means = gaussians.means
@@ -115,7 +104,7 @@ def project(
     )  # (V, N, 2, 3)
 
     # Sigma2D = J W R S S^T R^T W^T J^T = T T^T with T = J W R S.
-    M = quat_to_rotmat(gaussians.quats.astype(dt)) * gaussians.scales.astype(dt)[:, None, :]  # (N, 3, 3) = R S
+    M = quat_to_mat(gaussians.quats.astype(dt)) * gaussians.scales.astype(dt)[:, None, :]  # (N, 3, 3) = R S
     JW = _matmul(J, W2C[:, None, :, :])  # (V, N, 2, 3)
     Tm = _matmul(JW, M[None])  # (V, N, 2, 3)
     a = jnp.sum(Tm[..., 0, :] * Tm[..., 0, :], -1) + eps2d

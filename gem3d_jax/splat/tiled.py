@@ -1,5 +1,4 @@
-"""Tile rasteriser with a custom VJP: the XLA implementation (CPU and GPU) and the dispatch to the Pallas
-kernel (``pallas_gpu``), which sits behind the same ``custom_vjp``.
+"""The tile rasteriser's XLA kernels (CPU and GPU): forward compositing and the recompute-based backward.
 
 Inputs are the depth-sorted intersection table of ``binning`` (features as rows (F, L + PAD), every tile's
 list contiguous), outputs per tile and pixel: C (3, G, P) colour without background, D (G, P) composited
@@ -10,38 +9,17 @@ the tile's list end or once every pixel has stopped. Only (C, D, T) are kept for
 Backward: recompute in the same order (``composite.bwd_chunk``) and emit one gradient row per intersection
 (reduced over the tile's pixels, no atomics); ``jax.grad`` then carries these rows to the Gaussians
 through the (low-contention) transpose of the gather in ``binning`` and through the projection.
+The custom VJP that picks this kernel or the Pallas one (``pallas_gpu``) is ``raster.raster``.
 """
 
 from __future__ import annotations
-
-import dataclasses
-from functools import partial
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 
 from gem3d_jax.splat import composite
-from gem3d_jax.splat.types import NUM_FEATURES
-
-
-@dataclasses.dataclass(frozen=True)
-class RasterConfig:
-    """Static configuration of one rasteriser call (hashable; a ``custom_vjp`` non-differentiable argument)."""
-
-    tiles_x: int
-    tiles_y: int
-    tile_size: int
-    capacity: int  # per-tile list capacity (lists are already truncated to it)
-    chunk: int  # list entries per compositing step (power of two for the Pallas kernel)
-    backend: str  # "xla" or "pallas"
-    interpret: bool = False  # run the Pallas kernel in interpret mode (CPU tests)
-    num_warps: int = 8
-    unroll: int = 4  # Pallas kernel: chunks per "every pixel stopped?" test
-
-    @property
-    def tiles_per_view(self) -> int:
-        return self.tiles_x * self.tiles_y
+from gem3d_jax.splat.types import NUM_FEATURES, RasterConfig
 
 
 def _tile_xy(cfg: RasterConfig, g):
@@ -53,7 +31,8 @@ def _rows(block):
     return tuple(block[k] for k in range(NUM_FEATURES))
 
 
-def _fwd_xla(cfg: RasterConfig, feats, start, count):
+def raster_fwd(cfg: RasterConfig, feats, start, count):
+    """Forward: feats (F, L + PAD) float32, start / count (G,) int32 -> C (3, G, P), D (G, P), T (G, P)."""
     B, P = cfg.chunk, cfg.tile_size**2
     G = start.shape[0]
     lane = jnp.arange(B, dtype=jnp.int32)
@@ -78,7 +57,9 @@ def _fwd_xla(cfg: RasterConfig, feats, start, count):
     return jnp.swapaxes(C, 0, 1), D, T
 
 
-def _bwd_xla(cfg: RasterConfig, feats, start, count, tile_of, cot):
+def raster_bwd(cfg: RasterConfig, feats, start, count, tile_of, cot):
+    """Backward: per-intersection gradient rows (F, L + PAD) of the 6 cotangent planes ``cot`` (each (G, P)),
+    zero where nothing was composited; tile_of (L,) int32 the tile of each list entry."""
     B, P = cfg.chunk, cfg.tile_size**2
     G = start.shape[0]
     capp = -(-cfg.capacity // B) * B
@@ -111,46 +92,6 @@ def _bwd_xla(cfg: RasterConfig, feats, start, count, tile_of, cot):
     d = bufs[gc, :, jnp.clip(k, 0, capp - 1)]  # (L, F)
     d = jnp.where(ok[:, None], d, 0.0).T
     return jnp.pad(d, ((0, 0), (0, feats.shape[1] - L)))
-
-
-def _fwd_impl(cfg, feats, start, count):
-    if cfg.backend == "pallas":
-        from gem3d_jax.splat import pallas_gpu
-
-        return pallas_gpu.raster_fwd(cfg, feats, start, count)
-    return _fwd_xla(cfg, feats, start, count)
-
-
-def _bwd_impl(cfg, feats, start, count, tile_of, cot):
-    if cfg.backend == "pallas":
-        from gem3d_jax.splat import pallas_gpu
-
-        return pallas_gpu.raster_bwd(cfg, feats, start, count, cot)
-    return _bwd_xla(cfg, feats, start, count, tile_of, cot)
-
-
-@partial(jax.custom_vjp, nondiff_argnums=(0,))
-def raster(cfg: RasterConfig, feats, start, count, tile_of):
-    """Composites every tile's list. feats (F, L + PAD) float32, start/count (G,) int32, tile_of (L,) int32.
-    Returns C (3, G, P), D (G, P), T (G, P) float32."""
-    return _fwd_impl(cfg, feats, start, count)
-
-
-def _raster_fwd(cfg, feats, start, count, tile_of):
-    C, D, T = _fwd_impl(cfg, feats, start, count)
-    return (C, D, T), (feats, start, count, tile_of, C, D, T)
-
-
-def _raster_bwd(cfg, res, cts):
-    feats, start, count, tile_of, C, D, T = res
-    vC, vD, vT = cts
-    G_tot = jnp.sum(C * vC, axis=0) + D * vD
-    cot = (vC[0], vC[1], vC[2], vD, G_tot, T * vT)
-    dfeats = _bwd_impl(cfg, feats, start, count, tile_of, cot)
-    return dfeats, None, None, None
-
-
-raster.defvjp(_raster_fwd, _raster_bwd)
 
 
 def tiles_to_images(x, num_views: int, cfg: RasterConfig, height: int, width: int):

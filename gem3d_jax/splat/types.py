@@ -7,6 +7,7 @@ transmittance would reach 1e-4 (= (1 - 0.99)^2, which keeps 1 / (1 - alpha) boun
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -81,3 +82,23 @@ def as_gaussians(means, quats, scales, opacities, colors) -> Gaussians:
     """Builds ``Gaussians`` from array-likes (float32)."""
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     return Gaussians(f(means), f(quats), f(scales), f(opacities), f(colors))
+
+
+@dataclasses.dataclass(frozen=True)
+class RasterConfig:
+    """Static configuration of one rasteriser call (hashable; a ``custom_vjp`` non-differentiable argument),
+    shared by the XLA (``tiled``) and Pallas (``pallas_gpu``) kernels."""
+
+    tiles_x: int
+    tiles_y: int
+    tile_size: int
+    capacity: int  # per-tile list capacity (lists are already truncated to it)
+    chunk: int  # list entries per compositing step (power of two for the Pallas kernel)
+    backend: str  # "xla" or "pallas"
+    interpret: bool = False  # run the Pallas kernel in interpret mode (CPU tests)
+    num_warps: int = 8
+    unroll: int = 4  # Pallas kernel: chunks per "every pixel stopped?" test
+
+    @property
+    def tiles_per_view(self) -> int:
+        return self.tiles_x * self.tiles_y

@@ -1,0 +1,290 @@
+"""Configuration of GEM3D's pretraining model and loss (paper §3.1, App. A; docs/PAPER.md §1.2-§1.8, §9).
+
+Frozen dataclasses, one per part: ``Encoder2DConfig`` (2D features), ``Extractor3DConfig`` (Alg. 1),
+``ReconstructorConfig`` (seeds and Snowflake point recovery), ``GaussianConfig`` (the Gaussian regressor),
+``LossConfig`` (loss terms, weights, schedules) and ``GEM3DConfig`` (all of them). Every field the paper leaves open
+says so in its comment ("paper: not given") with our value and why (docs/PAPER.md §8 lists them). This module
+imports no jax (command-line ``--help`` stays fast); ``GEM3DConfig.tiny()`` is the test / CPU size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from envs import workspace
+from gem3d_jax.geometry.bounds import Bounds, bounds_array
+
+__all__ = ["Encoder2DConfig", "Extractor3DConfig", "ReconstructorConfig", "GaussianConfig", "LossConfig",
+           "GEM3DConfig"]
+
+
+def _check_positive(name: str, value, allow_zero: bool = False) -> None:
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not ok or (value < 0 if allow_zero else value <= 0):
+        raise ValueError(f"{name} must be a {'non-negative' if allow_zero else 'positive'} number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Encoder2DConfig:
+    """The 2D encoder that gives per-pixel features (paper: frozen DINOv2 ViT-S/14, 384-d).
+
+    kind: 'cnn' (default: ``SmallCNN`` trained with the pretraining losses, because no weights can be downloaded;
+      docs/PAPER.md §8) or 'dinov2' (frozen ViT-S/14; load the user's weights file with ``load_dinov2_file``).
+    out_dim: CNN feature width C (paper: 384 DINOv2 channels; ours 32: the CNN is trained from scratch and the
+      feature volume is D^3 x C, so C drives memory). Ignored for 'dinov2' (384).
+    cnn_width: CNN channels at full resolution (not given; 32).
+    dino_image_size: side the image is resized to for the ViT (not given; 224 = 16 x 16 patches).
+    dino_freeze: keep the ViT frozen (paper: frozen).
+    """
+
+    kind: str = "cnn"
+    out_dim: int = 32
+    cnn_width: int = 32
+    dino_image_size: int = 224
+    dino_freeze: bool = True
+
+    def __post_init__(self):
+        if self.kind not in ("cnn", "dinov2"):
+            raise ValueError(f"Encoder2DConfig.kind must be 'cnn' or 'dinov2', got {self.kind!r}")
+        _check_positive("Encoder2DConfig.out_dim", self.out_dim)
+        _check_positive("Encoder2DConfig.cnn_width", self.cnn_width)
+
+    @property
+    def feature_dim(self) -> int:
+        """C of the per-pixel features for the standard models (ViT-S/14: 384); the extractor reads the encoder's."""
+        return 384 if self.kind == "dinov2" else self.out_dim
+
+
+@dataclass(frozen=True)
+class Extractor3DConfig:
+    """The 3D feature extractor (Alg. 1): 2D features -> points -> voxels -> fusion 3D U-Net -> F.
+
+    D: voxel grid side (paper 100; default 48: 1.33 cm voxels over our 0.64 m box, docs/PAPER.md §9).
+    bounds: (x0, y0, z0, x1, y1, z1) metres (paper: RLBench box; ours ``envs.workspace.SCENE_BOUNDS``).
+    fps_sample_num: N, FPS size of the cropped input cloud (paper 512; we read 'fps_sample_num' as N,
+      docs/PAPER.md §1.2).
+    min_points: a scene with fewer cropped points is 'empty': its F is zeroed and it is counted (not given; 8).
+    unet_channels: U-Net widths, finest first (paper: not given; GNFactor's [8, 16, 32, 64]).
+    feat_dim: channels of F (paper 128).
+    unet_upsample: 'trilinear' | 'nearest' (resize + conv instead of ConvTranspose3d, docs/ARCHITECTURE.md §5.2).
+    norm_groups: GroupNorm groups in the CNN / U-Net (not given; 4).
+    encoder2d: see ``Encoder2DConfig``.
+    """
+
+    D: int = 48
+    bounds: tuple[float, float, float, float, float, float] = workspace.SCENE_BOUNDS
+    fps_sample_num: int = 2048
+    min_points: int = 8
+    unet_channels: tuple[int, ...] = (8, 16, 32, 64)
+    feat_dim: int = 128
+    unet_upsample: str = "trilinear"
+    norm_groups: int = 4
+    encoder2d: Encoder2DConfig = field(default_factory=Encoder2DConfig)
+
+    def __post_init__(self):
+        _check_positive("Extractor3DConfig.D", self.D)
+        _check_positive("Extractor3DConfig.fps_sample_num", self.fps_sample_num)
+        _check_positive("Extractor3DConfig.feat_dim", self.feat_dim)
+        _check_positive("Extractor3DConfig.min_points", self.min_points, allow_zero=True)
+        if np.shape(self.bounds) != (6,):
+            raise ValueError(f"Extractor3DConfig.bounds must be 6 finite numbers with max > min, got {self.bounds}")
+        try:
+            Bounds.of(self.bounds)
+        except ValueError as e:
+            raise ValueError(f"Extractor3DConfig.bounds must be 6 finite numbers with max > min, got {self.bounds}: "
+                             f"{e}") from None
+
+    def bounds_array(self) -> np.ndarray:
+        """(2, 3) float32: row 0 the min corner, row 1 the max corner."""
+        return bounds_array(self.bounds)
+
+
+@dataclass(frozen=True)
+class ReconstructorConfig:
+    """Seeds (Alg. 2) and Snowflake point recovery (§3.1.2).
+
+    d: seed grid side, d^3 learnable voxel queries / seeds (paper 7 -> 343).
+    query_dim: query width (paper 128).
+    coarse_heads / coarse_layers: the coarse cross-attention to AdaptiveAvgPool(F, d) (not given; 4 heads, 1 layer).
+    use_dca: the 3D deformable cross-attention; False = the paper's 'w/o DCA' ablation: plain cross-attention
+      from the queries to F average-pooled to ``nodca_pool``^3 tokens (not given; 2d, i.e. 14^3 at d=7).
+    dca_heads / dca_points / dca_layers: (not given; VoxFormer's 8 heads x 8 points, 1 layer).
+    dca_offset_range: offset bound in coarse cells (not given; 1.0 = the query's own cell and half its neighbours).
+    cpb_hidden / cpb_scale: log-CPB MLP width and displacement factor (DAT: 32, 4.0).
+    ffn_mult: FFN width multiple in the attention blocks (not given; 2).
+    use_snowflake: the three SPD stages; False = the 'w/o Snowflake' ablation: one MLP maps every seed token
+      (+ its F sample) to all prod(up_factors) children at once, offsets bounded by sum(disp_scales).
+    up_factors: r per SPD stage (not given; (2, 2, 4): 343 -> 686 -> 1372 -> 5488 points at d=7).
+    disp_scales: displacement bound per stage, metres (not given; 6, 3, 1.5 cm: about the coarse-cell size / r,
+      shrinking by 2 per stage like the point spacing).
+    spd_dim: SPD / skip-transformer width (SnowflakeNet 128; ours 96 keeps the default model under 2M parameters,
+      8 MiB of float32; the decoder is ~45% of the model).
+    n_knn: skip-transformer neighbours (SnowflakeNet 16).
+    knn_pos_scale: the skip-transformer sees box-normalised positions times this (not given; 10).
+    merge_input: SnowflakeNet's seed merge: the d^3 generated seeds and the observed (FPS-sampled input) points
+      are pooled and farthest-point-sampled back to d^3 seeds before the SPD stages; an observed seed carries the
+      token of its nearest generated seed. GEM3D's Alg. 2 is silent; without it the tiny CPU preset's
+      reconstruction stays input-independent (a mean scene) for its whole run, so we follow SnowflakeNet.
+    """
+
+    d: int = 7
+    query_dim: int = 128
+    coarse_heads: int = 4
+    coarse_layers: int = 1
+    use_dca: bool = True
+    dca_heads: int = 8
+    dca_points: int = 8
+    dca_layers: int = 1
+    dca_offset_range: float = 1.0
+    cpb_hidden: int = 32
+    cpb_scale: float = 4.0
+    nodca_pool: int | None = None
+    ffn_mult: int = 2
+    use_snowflake: bool = True
+    up_factors: tuple[int, ...] = (2, 2, 4)
+    disp_scales: tuple[float, ...] = (0.06, 0.03, 0.015)
+    spd_dim: int = 96
+    n_knn: int = 16
+    knn_pos_scale: float = 10.0
+    merge_input: bool = True
+
+    def __post_init__(self):
+        _check_positive("ReconstructorConfig.d", self.d)
+        if len(self.up_factors) != len(self.disp_scales):
+            raise ValueError(f"up_factors {self.up_factors} and disp_scales {self.disp_scales} differ in length")
+        for r in self.up_factors:
+            if not isinstance(r, (int, np.integer)) or r < 1:
+                raise ValueError(f"up_factors must be positive ints, got {self.up_factors}")
+        for s in self.disp_scales:
+            _check_positive("ReconstructorConfig.disp_scales[i]", s)
+        if self.query_dim % self.dca_heads or self.query_dim % self.coarse_heads:
+            raise ValueError(f"query_dim {self.query_dim} must be divisible by dca_heads {self.dca_heads} "
+                             f"and coarse_heads {self.coarse_heads}")
+
+    @property
+    def num_seeds(self) -> int:
+        return self.d ** 3
+
+    @property
+    def stage_sizes(self) -> tuple[int, ...]:
+        """Point counts of the seeds and every SPD stage, e.g. (343, 686, 1372, 5488)."""
+        sizes = [self.num_seeds]
+        for r in self.up_factors:
+            sizes.append(sizes[-1] * int(r))
+        return tuple(sizes)
+
+    @property
+    def stage_ids(self) -> tuple[int, ...]:
+        """Indices (into ``stage_sizes`` / the batch's gt_points_i) of the point sets the model predicts."""
+        n = len(self.up_factors)
+        return tuple(range(n + 1)) if self.use_snowflake else (0, n)
+
+
+@dataclass(frozen=True)
+class GaussianConfig:
+    """The Gaussian regressor (ResNetFC on trilinear F + PE(xyz)), §3.1.3.
+
+    hidden / n_blocks / combine_layer: ResNetFC size (ManiGaussian 512 / 5 / 3; ours 128 / 4 / 3 for the size budget).
+    pe_freqs / pe_factor: positional encoding of box-normalised [0, 1] xyz (ManiGaussian 6 / 1.5 -> 39 dims).
+    colour: sigmoid RGB, view-independent (paper: not given; ManiGaussian SH degree 1. RGB keeps both methods
+      comparable and SH-1 buys little with 8 nearby views).
+    opacity_bias: initial opacity logit (-2.0 -> 0.12, Splatter Image / ManiGaussian).
+    scale_min / scale_max / scale_init: scale = min + (max - min) sigmoid(raw), metres (not given;
+      a bounded sigmoid instead of ManiGaussian's exp + clamp_max(0.05), which has no gradient above the clamp;
+      max 0.05 as ManiGaussian's clamp, init 1 cm ~ the final point spacing).
+    out_gain: LeCun-normal gain of the output layer, so that initial outputs are dominated by their biases.
+    """
+
+    hidden: int = 128
+    n_blocks: int = 4
+    combine_layer: int = 3
+    pe_freqs: int = 6
+    pe_factor: float = 1.5
+    opacity_bias: float = -2.0
+    scale_min: float = 5e-4
+    scale_max: float = 0.05
+    scale_init: float = 0.01
+    out_gain: float = 0.1
+
+    def __post_init__(self):
+        if not 0 < self.scale_min < self.scale_init < self.scale_max:
+            raise ValueError(f"need 0 < scale_min < scale_init < scale_max, got "
+                             f"{self.scale_min}, {self.scale_init}, {self.scale_max}")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss terms and weights (§3.1, App. A.3).
+
+    rec_weight / rend_weight: L = rec_weight * L_rec + rend_weight * L_rend (paper: not given). L_rec is the sum over
+      the 4 point sets of Chamfer-L2 in m^2; at ~1 cm accuracy it is ~1e-3 in total, a converged photometric MSE is
+      ~1e-3 too, so 10 : 1 keeps geometry the stronger term once rendering starts.
+    focal_gamma: exponent of the focal photometric weights (paper: not given; 1.0; 0 = plain MSE, the 'w/o focal'
+      ablation). Our interpretation: w = (|e| / max|e|)^gamma per image, detached (docs/PAPER.md §7).
+    render_delta: steps with rendering off at the start (paper 40K of 100K; the trainer uses it).
+    repeat_schedule: k consecutive steps per scene, stepped through in equal fractions of training (paper [4,3,2,1]).
+    background: RGB the splats are composited over (ManiGaussian: black); set it to the envs renderer's.
+    log_ssim: also log SSIM of the rendered views (metric only, no gradient).
+    """
+
+    rec_weight: float = 10.0
+    rend_weight: float = 1.0
+    focal_gamma: float = 1.0
+    render_delta: int = 40_000
+    repeat_schedule: tuple[int, ...] = (4, 3, 2, 1)
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    log_ssim: bool = True
+
+    def __post_init__(self):
+        _check_positive("LossConfig.rec_weight", self.rec_weight, allow_zero=True)
+        _check_positive("LossConfig.rend_weight", self.rend_weight, allow_zero=True)
+        _check_positive("LossConfig.focal_gamma", self.focal_gamma, allow_zero=True)
+
+
+@dataclass(frozen=True)
+class GEM3DConfig:
+    """Everything of the pretraining model and its loss. ``D`` / ``bounds`` / ``bounds_array()`` delegate to the
+    extractor (the policy checks its teacher through them)."""
+
+    extractor: Extractor3DConfig = field(default_factory=Extractor3DConfig)
+    recon: ReconstructorConfig = field(default_factory=ReconstructorConfig)
+    gaussians: GaussianConfig = field(default_factory=GaussianConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    @property
+    def D(self) -> int:
+        return self.extractor.D
+
+    @property
+    def bounds(self) -> tuple[float, ...]:
+        return self.extractor.bounds
+
+    def bounds_array(self) -> np.ndarray:
+        return self.extractor.bounds_array()
+
+    @property
+    def stage_sizes(self) -> tuple[int, ...]:
+        return self.recon.stage_sizes
+
+    def replace(self, **kw) -> "GEM3DConfig":
+        return dataclasses.replace(self, **kw)
+
+    @classmethod
+    def tiny(cls, **overrides) -> "GEM3DConfig":
+        """CPU / test size: D = 16, N = 256 input points, 27 seeds -> 54 -> 108 -> 216 points, widths 8-32."""
+        cfg = cls(
+            extractor=Extractor3DConfig(
+                D=16, fps_sample_num=256, min_points=4, unet_channels=(4, 8, 16), feat_dim=32,
+                encoder2d=Encoder2DConfig(out_dim=8, cnn_width=8),
+            ),
+            recon=ReconstructorConfig(
+                d=3, query_dim=32, coarse_heads=2, dca_heads=2, dca_points=4, up_factors=(2, 2, 2),
+                disp_scales=(0.08, 0.04, 0.02), spd_dim=32, n_knn=8,
+            ),
+            gaussians=GaussianConfig(hidden=32, n_blocks=2, combine_layer=2, scale_init=0.02),
+            loss=LossConfig(render_delta=2),
+        )
+        return dataclasses.replace(cfg, **overrides) if overrides else cfg
