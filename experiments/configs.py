@@ -1,112 +1,85 @@
-"""Run configs and presets: ``tiny`` (CPU, minutes; tests and the README's default run), ``default`` (one GPU,
-minutes: one <10-minute GPU command collects, pretrains, trains two methods and evaluates) and ``paper`` (the
-paper's hyperparameters, docs/PAPER.md §1.2-§1.3).
+"""The presets, in one place: ``tiny`` (CPU, minutes; tests and the README's default run), ``default`` (one GPU,
+minutes) and ``paper`` (the paper's hyperparameters, docs/PAPER.md §1.2-§1.3), for pretraining
+(:func:`pretrain_preset`) and for the policy (:func:`policy_preset`), plus the model sizes the unit tests use
+(:func:`gem3d_model`, :func:`policy_model`, name ``"test"``).
 
-Every field can be set from the command line: ``--train.steps 500 --model.extractor.D 48``.
+The schemas live in the library (``gem3d_jax.pretrain.config``, ``gem3d_jax.policy.config``); a checkpoint can be
+reloaded without this package. Every field can be set from the command line: ``--train.steps 500
+--model.extractor.D 48``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
-from gem3d_jax.policy.data import PolicyDataConfig
-from gem3d_jax.policy.model import PolicyConfig
-from gem3d_jax.pretrain.baseline import BaselineConfig
-from gem3d_jax.pretrain.data import PretrainDataConfig
-from gem3d_jax.pretrain.model import (
+from gem3d_jax.config import CollectConfig
+from gem3d_jax.policy.config import EvalConfig, PolicyConfig, PolicyDataConfig, PolicyRun, PolicyTrainConfig
+from gem3d_jax.pretrain.config import (
+    BaselineConfig,
     Encoder2DConfig,
     Extractor3DConfig,
     GaussianConfig,
     GEM3DConfig,
     LossConfig,
+    PretrainDataConfig,
+    PretrainRun,
+    PretrainTrainConfig,
     ReconstructorConfig,
+    SplatConfig,
 )
+
+__all__ = ["PRESETS", "pretrain_preset", "policy_preset", "gem3d_model", "policy_model", "with_workdir",
+           # the schemas, re-exported for older imports
+           "CollectConfig", "EvalConfig", "PolicyRun", "PolicyTrainConfig", "PretrainRun", "PretrainTrainConfig",
+           "SplatConfig"]
 
 PRESETS = ("tiny", "default", "paper")
 
 
-@dataclass(frozen=True)
-class CollectConfig:
-    """Collection a run makes for itself when its data folder is empty."""
-
-    auto: bool = True  # collect missing episodes before training
-    episodes: int = 20  # per task (attempted; failed expert episodes are not saved)
-    height: int = 64
-    width: int = 64
-    batch_size: int = 16
-    seed: int = 0
+# ------------------------------------------------------------------------------------------------ model sizes
 
 
-@dataclass(frozen=True)
-class SplatConfig:
-    backend: str = "auto"  # 'auto' (GPU kernel where it runs, else tiled XLA) | 'tiled' | 'pallas' | 'dense'
-    tile_capacity: int = 1024  # Gaussians per 16x16 tile list (overflow drops the farthest; counted)
+def gem3d_model(name: str, **overrides) -> GEM3DConfig:
+    """GEM3D model sizes by name: ``"test"`` (unit tests: D = 16, N = 256 input points, 27 seeds -> 54 -> 108 -> 216
+    points, widths 8-32), ``"tiny"`` (the tiny preset's teacher, D = 32) or ``"default"`` (the dataclass defaults)."""
+    if name == "test":
+        cfg = GEM3DConfig(
+            extractor=Extractor3DConfig(
+                D=16, fps_sample_num=256, min_points=4, unet_channels=(4, 8, 16), feat_dim=32,
+                encoder2d=Encoder2DConfig(out_dim=8, cnn_width=8),
+            ),
+            recon=ReconstructorConfig(
+                d=3, query_dim=32, coarse_heads=2, dca_heads=2, dca_points=4, up_factors=(2, 2, 2),
+                disp_scales=(0.08, 0.04, 0.02), spd_dim=32, n_knn=8,
+            ),
+            gaussians=GaussianConfig(hidden=32, n_blocks=2, combine_layer=2, scale_init=0.02),
+            loss=LossConfig(render_delta=2),
+        )
+    elif name == "tiny":
+        cfg = _tiny_gem3d(TINY_D)
+    elif name == "default":
+        cfg = GEM3DConfig()
+    else:
+        raise ValueError(f"unknown GEM3D model size {name!r}; choose 'test', 'tiny' or 'default'")
+    return dataclasses.replace(cfg, **overrides) if overrides else cfg
 
 
-@dataclass(frozen=True)
-class PretrainTrainConfig:
-    steps: int = 2000
-    batch_size: int = 1  # per device (paper: 1); the global batch is batch_size x devices
-    devices: int = 0  # data-parallel devices; 0 = all visible
-    fast_compile: bool = True  # on CPU only: XLA backend optimisation level 0 (compiles ~5x faster)
-    lr: float = 1e-4  # paper: AdamW 1e-4
-    weight_decay: float = 1e-4  # paper: not given (optax's AdamW default)
-    repeats: tuple[int, ...] = (4, 3, 2, 1)  # paper: k consecutive steps per scene
-    seed: int = 0
-    log_every: int = 10
-    ckpt_every: int = 500
-    eval_frames: int = 16  # held-out frames evaluated at the end (0 = skip)
-    eval_height: int = 0  # novel-view render size at evaluation (0 = the data's)
-
-
-@dataclass(frozen=True)
-class PretrainRun:
-    """``python -m experiments.pretrain``: GEM3D (or the ManiGaussian-style baseline) pretraining."""
-
-    preset: str = "tiny"
-    method: str = "gem3d"  # 'gem3d' | 'manigaussian'
-    workdir: str = "runs/pretrain_tiny"
-    model: GEM3DConfig = field(default_factory=GEM3DConfig)
-    baseline: BaselineConfig = field(default_factory=BaselineConfig)
-    data: PretrainDataConfig = field(default_factory=PretrainDataConfig)
-    collect: CollectConfig = field(default_factory=CollectConfig)
-    splat: SplatConfig = field(default_factory=SplatConfig)
-    train: PretrainTrainConfig = field(default_factory=PretrainTrainConfig)
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    episodes: int = 10  # per task per shift level (paper: 100)
-    max_keyframes: int = 25  # paper / PerAct: 25
-    shifts: tuple[str, ...] = ("none",)  # 'none' | 'moderate' | 'large'
-    seed: int = 1000  # evaluation episodes' env keys (disjoint from collection seeds)
-    batch_size: int = 16
-
-
-@dataclass(frozen=True)
-class PolicyTrainConfig:
-    steps: int = 3000
-    batch_size: int = 1  # per device (paper: 1); the global batch is batch_size x devices
-    devices: int = 0  # data-parallel devices; 0 = all visible
-    fast_compile: bool = True  # on CPU only: XLA backend optimisation level 0 (compiles ~5x faster)
-    seed: int = 0
-    log_every: int = 10
-    save_fractions: tuple[float, ...] = (0.8, 1.0)  # paper: evaluate the 80% and the final checkpoints
-
-
-@dataclass(frozen=True)
-class PolicyRun:
-    """``python -m experiments.policy --task meat_on_grill``."""
-
-    preset: str = "tiny"
-    workdir: str = "runs/policy_tiny"
-    teacher: str = ""  # a pretraining run directory; '' = pretrain one (preset's) if the method needs it
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
-    data: PolicyDataConfig = field(default_factory=PolicyDataConfig)
-    collect: CollectConfig = field(default_factory=CollectConfig)
-    train: PolicyTrainConfig = field(default_factory=PolicyTrainConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
+def policy_model(name: str, **overrides) -> PolicyConfig:
+    """Policy sizes by name: ``"test"`` (unit tests: D = 16, p = 4 -> 64 tokens, 32 latents x 64, depth 1, no
+    dropout), ``"default"`` (one GPU: D = 48, p = 4 -> 1728 tokens, 256 latents x 256, depth 4) or ``"paper"`` (D =
+    100, p = 5 -> 8000 tokens + 77 language, 2048 latents x 512, depth 6, 8 x 64 heads)."""
+    base = {
+        "test": dict(D=16, patch=4, voxel_dim=16, max_lang_len=8, num_latents=32, latent_dim=64, depth=1,
+                     latent_heads=2, latent_dim_head=32, cross_dim_head=32, final_dim=16, head_hidden=64,
+                     input_dropout=0.0, attn_dropout=0.0, total_steps=100),
+        "default": dict(total_steps=3000),
+        "paper": dict(D=100, patch=5, max_lang_len=77, num_latents=2048, latent_dim=512, depth=6, latent_heads=8,
+                      latent_dim_head=64, total_steps=12000),
+    }
+    if name not in base:
+        raise ValueError(f"unknown policy size {name!r}; choose one of {sorted(base)}")
+    return PolicyConfig(**{**base[name], **overrides})
 
 
 # ------------------------------------------------------------------------------------------------ presets
@@ -172,7 +145,7 @@ def policy_preset(name: str) -> PolicyRun:
         # No SE(3) augmentation: with 6 demonstrations and 600 samples, learning yaw/shift invariance is out of
         # reach and the heads stay at their prior (1% of training keyframes within 1 voxel, measured); without
         # it they fit their training keyframes, which is what the CPU preset checks. default/paper augment.
-        pol = PolicyConfig.tiny(D=TINY_D, patch=4, total_steps=300, voxel_dim=8, final_dim=8, teacher_dim=16,
+        pol = policy_model("test", D=TINY_D, patch=4, total_steps=300, voxel_dim=8, final_dim=8, teacher_dim=16,
                                 upsample="transpose", lr=1e-3, augment=False)
         return PolicyRun(
             preset="tiny", workdir="runs/policy_tiny", policy=pol,
@@ -182,7 +155,7 @@ def policy_preset(name: str) -> PolicyRun:
             eval=EvalConfig(episodes=4, max_keyframes=10, shifts=("none",), batch_size=4),
         )
     if name == "default":
-        pol = PolicyConfig.default(total_steps=2000)
+        pol = policy_model("default", total_steps=2000)
         return PolicyRun(
             preset="default", workdir="runs/policy_default", policy=pol,
             data=PolicyDataConfig(root="runs/data_default/front", max_episodes=20),
@@ -191,7 +164,7 @@ def policy_preset(name: str) -> PolicyRun:
             eval=EvalConfig(episodes=50, max_keyframes=25, shifts=("none", "moderate", "large"), batch_size=50),
         )
     if name == "paper":
-        pol = PolicyConfig.paper()
+        pol = policy_model("paper")
         return PolicyRun(
             preset="paper", workdir="runs/policy_paper", policy=pol,
             data=PolicyDataConfig(root="runs/data_paper/front", max_episodes=20),

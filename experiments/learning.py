@@ -51,6 +51,7 @@ def heldout_data(run, episodes: int):
 
 
 def train_and_fit(run, seeds, steps: int, evals: int, heldout: int, out_dir: str) -> list[dict]:
+    from experiments import prepare
     from gem3d_jax import checkpoint as ckpt_lib
     from gem3d_jax.policy import train as train_lib
     from gem3d_jax.policy.agent import Agent
@@ -64,6 +65,7 @@ def train_and_fit(run, seeds, steps: int, evals: int, heldout: int, out_dir: str
             run, workdir=os.path.join(out_dir, f"seed{seed}"),
             train=dataclasses.replace(run.train, steps=steps, seed=seed, save_fractions=fracs),
             policy=run.policy.replace(total_steps=steps))
+        r = prepare.policy_run(r)
         s = train_lib.train(r)
         print(f"seed {seed}: {s['steps']} steps in {s['wall_s']:.0f} s", flush=True)
         if heldout and hold is None:

@@ -53,8 +53,10 @@ def main(argv=None) -> int:
 
     enable_compilation_cache()
     args, run = parse(sys.argv[1:] if argv is None else argv)
+    from experiments import prepare
     from gem3d_jax.policy import train as train_lib
 
+    run = prepare.policy_run(run)
     summary = train_lib.train(run)
     l = summary["last"] or {}
     print(f"trained {summary['steps']} steps on {summary['transitions']} transitions in {summary['wall_s']:.1f} s; "

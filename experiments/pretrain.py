@@ -44,8 +44,10 @@ def main(argv=None) -> int:
 
     enable_compilation_cache()
     args, run = parse(sys.argv[1:] if argv is None else argv)
+    from experiments import prepare
     from gem3d_jax.pretrain import train as train_lib
 
+    prepare.pretrain_data(run)
     summary = train_lib.train(run)
     f, l = summary["first"] or {}, summary["last"] or {}
     key = "rec" if "rec" in l else "mse"

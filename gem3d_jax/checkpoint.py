@@ -72,6 +72,10 @@ def check_config(workdir: str, cfg, ignore: Sequence[str] = ()) -> None:
     old = read_config_dict(workdir)
     if old is None:
         return
+    try:  # an older config.json lacks the fields added since: read it with their defaults before comparing
+        old = config_lib.to_dict(config_lib.from_dict(type(cfg), old))
+    except (TypeError, ValueError):
+        pass  # not a config of this kind: the raw diff below names the fields that differ
     d = config_lib.diff(old, cfg, ignore=ignore)
     if d:
         raise ConfigMismatchError(

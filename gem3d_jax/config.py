@@ -164,3 +164,15 @@ def diff(a, b, ignore: Sequence[str] = ()) -> list[str]:
 
 def dumps(cfg) -> str:
     return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    """The demonstrations a run collects for itself when its data folder lacks them (``experiments/``)."""
+
+    auto: bool = True  # collect missing episodes before training
+    episodes: int = 20  # per task (attempted; failed expert episodes are not saved)
+    height: int = 64
+    width: int = 64
+    batch_size: int = 16
+    seed: int = 0

@@ -1,9 +1,14 @@
 """Closed-loop, view-shift evaluation (paper §4.1, Tables 1-3): many episodes in one vmapped rollout.
 
 Each episode: reset with a variation (spread evenly), render the policy camera (the train view, or the front view
-rotated about the robot base by an azimuth sampled per episode with a fixed seed, ``envs.cameras``), predict a
-keyframe, execute it with the controller, repeat up to ``max_keyframes`` times or until success (an episode that
-succeeds is frozen, as RLBench terminates it). Success rates come with a 95% Wilson interval.
+rotated about the robot base by an azimuth sampled per episode with a fixed seed, ``envs.cameras``; optionally also
+raised / lowered and moved along its viewing ray, ``envs.viewshift``), predict a keyframe, execute it with the
+controller, repeat up to ``max_keyframes`` times or until success (an episode that succeeds is frozen, as RLBench
+terminates it). Success rates come with a 95% Wilson interval.
+
+Episode ``i`` of an evaluation with ``seed`` resets from the env key ``fold_in(key(seed), i)`` with variation
+``i % num_variations`` (``episode_keys``, ``episode_variations``): the same rule as the demonstrations
+(``envs.collect``), so two sets of episodes share no initial layout when their seeds differ.
 """
 
 from __future__ import annotations
@@ -16,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import cameras, rollout
-from envs.cameras import Rig
+from envs import cameras, rollout, viewshift
+from gem3d_jax.geometry.camera import Rig
 
 
 @dataclasses.dataclass
@@ -30,6 +35,8 @@ class EvalResult:
     variations: np.ndarray  # (N,)
     frames: np.ndarray | None = None  # (n_show, K+1, H, W, 3) uint8 policy-camera frames of a few episodes
     actions: np.ndarray | None = None  # (N, K, 3) executed keyframe positions
+    elevation_deg: float = 0.0  # elevation shift of every episode's camera (envs.viewshift)
+    distance_m: float = 0.0  # distance shift of every episode's camera (envs.viewshift)
 
     @property
     def rate(self) -> float:
@@ -51,15 +58,30 @@ def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     return (max(0.0, c - h), min(1.0, c + h))
 
 
-def episode_rigs(shift: str | float, n: int, height: int, width: int, seed: int) -> tuple[Rig, np.ndarray]:
-    """Per-episode front rigs: K (n,1,3,3), cam2world (n,1,4,4), and their azimuths (degrees).
+def episode_rigs(shift: str | float, n: int, height: int, width: int, seed: int, *, elevation_deg: float = 0.0,
+                 distance_m: float = 0.0) -> tuple[Rig, np.ndarray]:
+    """Per-episode front rigs: K (n,1,3,3), cam2world (n,1,4,4), and their azimuths (n,) in degrees.
 
-    ``shift``: 'none' | 'moderate' | 'large' (sampled with ``seed``) or a number (one exact azimuth for all)."""
+    ``shift``: 'none' | 'moderate' | 'large' (azimuths sampled with ``seed``) or a number (one exact azimuth for
+    all). ``elevation_deg`` / ``distance_m``: the same elevation and distance shift for every episode
+    (``envs.viewshift``; 0 = the paper's azimuth-only shift, built by ``envs.cameras``)."""
     if isinstance(shift, (int, float)) and not isinstance(shift, bool):
         az = np.full(n, float(shift))
     else:
         az = cameras.sample_shift_azimuths(np.random.default_rng(seed), str(shift), n)
-    return cameras.shifted_front_rigs(az, height, width), az
+    if elevation_deg == 0.0 and distance_m == 0.0:
+        return cameras.shifted_front_rigs(az, height, width), az
+    return viewshift.shifted_rigs(az, height, width, elevation_deg=elevation_deg, distance_m=distance_m), az
+
+
+def episode_keys(seed: int, ids) -> jax.Array:
+    """(B,) env keys of episodes ``ids`` (B,) of an evaluation with ``seed``: ``fold_in(key(seed), i)``."""
+    return jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(jnp.asarray(ids))
+
+
+def episode_variations(env, ids) -> jax.Array:
+    """(B,) int32 variations of episodes ``ids``: ``i % num_variations`` (spread evenly)."""
+    return jnp.asarray(np.asarray(ids) % env.num_variations, jnp.int32)
 
 
 def _select(done, old, new):
@@ -68,8 +90,12 @@ def _select(done, old, new):
 
 def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, shift: str | float = "none",
                  height: int = 64, width: int = 64, max_keyframes: int = 25, seed: int = 1000,
-                 batch_size: int = 16, show: int = 0) -> EvalResult:
-    """Evaluate ``agent`` on ``num_episodes`` episodes of ``env``; ``show`` episodes' frames are kept."""
+                 batch_size: int = 16, show: int = 0, elevation_deg: float = 0.0,
+                 distance_m: float = 0.0) -> EvalResult:
+    """Evaluate ``agent`` on ``num_episodes`` episodes of ``env``; ``show`` episodes' frames are kept.
+
+    ``shift`` as in ``episode_rigs`` (the camera's azimuth); ``elevation_deg`` / ``distance_m`` add an elevation /
+    distance shift to every episode's camera (``envs.viewshift``)."""
     if num_episodes <= 0:
         raise ValueError(f"num_episodes must be positive, got {num_episodes}")
     reset = rollout.compiled(env, "reset")
@@ -77,15 +103,16 @@ def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, sh
     success = rollout.compiled(env, "success")
     render = rollout.compiled(env, "render_rigs", height=height, width=width)
     proprio = rollout.compiled(env, "proprio")
-    rigs_all, az_all = episode_rigs(shift, num_episodes, height, width, seed + 7)
+    rigs_all, az_all = episode_rigs(shift, num_episodes, height, width, seed + 7, elevation_deg=elevation_deg,
+                                    distance_m=distance_m)
     succ_all, steps_all, var_all, frames_all, acts_all = [], [], [], [], []
     B = min(batch_size, num_episodes)
     for start in range(0, num_episodes, B):
         ids = np.arange(start, min(start + B, num_episodes))
         n = len(ids)
         pad = np.concatenate([ids, np.repeat(ids[-1:], B - n)])
-        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(jnp.asarray(pad))
-        var = jnp.asarray(pad % env.num_variations, jnp.int32)
+        keys = episode_keys(seed, pad)
+        var = episode_variations(env, pad)
         rigs = jax.tree.map(lambda a: a[pad], rigs_all)
         s = reset(keys, var)
         if hasattr(agent, "begin"):
@@ -125,6 +152,7 @@ def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, sh
         task=task, shift=str(shift), successes=np.concatenate(succ_all), steps=np.concatenate(steps_all),
         azimuths=np.asarray(az_all), variations=np.concatenate(var_all),
         frames=np.concatenate(frames_all) if frames_all else None, actions=np.concatenate(acts_all),
+        elevation_deg=float(elevation_deg), distance_m=float(distance_m),
     )
 
 

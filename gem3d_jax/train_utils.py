@@ -32,7 +32,7 @@ def check_finite(metrics: dict, step: int, scenes: Sequence[Any], last_checkpoin
 
 
 class MetricsLog:
-    """Append-only JSONL of per-step metrics; on resume, lines past the resumed step are dropped."""
+    """Append-only JSONL of per-step metrics; on resume from checkpoint N, the lines of steps >= N are dropped."""
 
     def __init__(self, path: str, resume_step: int | None = None):
         self.path = path
@@ -42,7 +42,8 @@ class MetricsLog:
             with open(path) as f:
                 for line in f:
                     try:
-                        if json.loads(line).get("step", -1) <= resume_step:
+                        # checkpoint N is the state after steps 0..N-1: the resumed run logs step N onwards
+                        if json.loads(line).get("step", -1) < resume_step:
                             keep.append(line)
                     except json.JSONDecodeError:
                         break  # a torn last line from an interrupted run
@@ -87,33 +88,6 @@ def data_sharding(mesh: Mesh) -> NamedSharding:
 
 def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
-
-
-def shard_batch(batch: Any, mesh: Mesh) -> Any:
-    """Put every array's leading (batch) axis on the mesh's 'data' axis (it must divide evenly)."""
-    n = mesh.devices.size
-    sh = data_sharding(mesh)
-
-    def put(x):
-        x = jnp.asarray(x) if not isinstance(x, jax.Array) else x
-        if x.ndim == 0:
-            return jax.device_put(x, replicated(mesh))
-        if x.shape[0] % n:
-            raise ValueError(f"batch axis {x.shape[0]} is not divisible by {n} devices")
-        return jax.device_put(x, sh)
-
-    return jax.tree.map(put, batch)
-
-
-def replicate(tree: Any, mesh: Mesh) -> Any:
-    return jax.device_put(tree, replicated(mesh))
-
-
-def lambda_schedule(step: jax.Array | int, total_steps: int, values: Sequence[float]) -> jax.Array:
-    """Piecewise-constant schedule over equal parts of training: values[i] during [i, i+1) * total/len."""
-    vals = jnp.asarray(values, jnp.float32)
-    i = jnp.clip((jnp.asarray(step) * len(values)) // max(total_steps, 1), 0, len(values) - 1)
-    return vals[i]
 
 
 # XLA:CPU spends most of a small train step's compile time in LLVM's optimisation passes; at level 0 (and without

@@ -15,6 +15,7 @@ import json
 import os
 import sys
 import time
+from experiments.configs import gem3d_model, policy_model
 
 CASES = ("pretrain", "policy_env", "restore")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -82,7 +83,7 @@ def _jit_init(init, abstract: bool = False):
 
 def pretrain_setup(abstract: bool = False):
     """(cfg, optimizer, graphdef, initial TrainState, synthetic batch of B scenes) of a reduced
-    GEM3DConfig.tiny() (see below); abstract: the state as ShapeDtypeStructs (a restore target)."""
+    gem3d_model("test") (see below); abstract: the state as ShapeDtypeStructs (a restore target)."""
     import dataclasses
 
     import optax
@@ -91,8 +92,8 @@ def pretrain_setup(abstract: bool = False):
     from gem3d_jax.pretrain import losses
     from gem3d_jax.pretrain.model import GEM3D, GEM3DConfig
 
-    tiny = GEM3DConfig.tiny()
-    # GEM3DConfig.tiny() with a 2-level U-Net and one SPD stage (27 -> 54 points): every module type of the model
+    tiny = gem3d_model("test")
+    # gem3d_model("test") with a 2-level U-Net and one SPD stage (27 -> 54 points): every module type of the model
     # is in the step, and its compile time is about half of tiny()'s (which would dominate this test on 2 cores).
     cfg = dataclasses.replace(tiny, extractor=dataclasses.replace(tiny.extractor, unet_channels=(4, 8)),
                               recon=dataclasses.replace(tiny.recon, up_factors=(2,), disp_scales=(0.04,)))
@@ -202,7 +203,7 @@ def case_restore(out: str) -> dict:
 
 
 def policy_setup():
-    """(cfg, graphdef, initial TrainState, synthetic batch of B samples) of PolicyConfig.tiny(distill='none')."""
+    """(cfg, graphdef, initial TrainState, synthetic batch of B samples) of policy_model("test", distill='none')."""
     from flax import nnx
 
     from gem3d_jax import geometry as geo
@@ -211,7 +212,7 @@ def policy_setup():
 
     sentences = ["pick up the red block", "pick up the blue block"]
     tok = language.Tokenizer(sentences, max_len=8)
-    cfg = PolicyConfig.tiny(vocab_size=tok.vocab_size, distill="none")  # augmentation on: exercises the keys
+    cfg = policy_model("test", vocab_size=tok.vocab_size, distill="none")  # augmentation on: exercises the keys
     rng = np.random.default_rng(1)
     lo, hi = cfg.bounds_array
     hw = 12

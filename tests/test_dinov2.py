@@ -15,6 +15,7 @@ from flax import nnx
 
 from gem3d_jax.nn.dinov2 import DinoV2ViTS14, _resample_grid, load_dinov2_file, load_dinov2_state_dict
 from gem3d_jax.pretrain import Encoder2DConfig, Extractor3D, GEM3DConfig, trainable_filter
+from experiments.configs import gem3d_model
 
 FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "dinov2_small.npz")
 FAST = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
@@ -105,7 +106,7 @@ def test_converter_errors_name_the_key(fixture):
 
 
 def test_extractor_with_frozen_dinov2(loaded):
-    cfg = GEM3DConfig.tiny()
+    cfg = gem3d_model("test")
     ecfg = dataclasses.replace(cfg.extractor, encoder2d=Encoder2DConfig(kind="dinov2", dino_image_size=28))
     g0, st0 = nnx.split(loaded)
 

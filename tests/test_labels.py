@@ -15,6 +15,7 @@ from gem3d_jax import geometry as geo
 from gem3d_jax.policy import labels as lab
 from gem3d_jax.policy.model import PolicyConfig
 from gem3d_jax.policy.train_step import augment_batch
+from experiments.configs import policy_model
 
 BOUNDS = workspace.bounds_array()
 D = 32
@@ -121,7 +122,7 @@ def test_bad_inputs():
 
 
 # ------------------------------------------------------------------------------------------------ SE(3) round trip
-CFG = PolicyConfig.tiny(D=D, patch=4)
+CFG = policy_model("test", D=D, patch=4)
 
 
 def _aug_batch(pos, quat, seed):

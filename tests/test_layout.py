@@ -9,10 +9,6 @@ is imported, except in the last test, which imports a config module in a fresh i
 * the splatting package depends on gem3d_jax.geometry only, its kernels never import the dispatcher, and library
   code keeps no global state;
 * every document the code cites is in docs/, with the cited section; no machine-local paths.
-
-Where a rule is still broken in files that are being reworked elsewhere, the check of those files is a separate test
-marked ``xfail(strict=True)`` with the reason: it fails today, and turns into an error once the files are fixed, so
-that the mark is removed then.
 """
 
 from __future__ import annotations
@@ -32,17 +28,6 @@ MAX_LINES = 450
 QUATERNION_MODULE = "gem3d_jax/geometry/quaternion.py"
 BOUNDS_MODULE = "gem3d_jax/geometry/bounds.py"
 METRICS_MODULE = "gem3d_jax/metrics.py"
-
-# Files being reworked in parallel (configs into the library, one training loop, the policy package). Their
-# violations are checked by the xfail tests below; every other file must pass now.
-REWORKED = ("gem3d_jax/policy/", "gem3d_jax/pretrain/train.py", "gem3d_jax/pretrain/losses.py",
-            "gem3d_jax/train_utils.py", "gem3d_jax/config.py", "gem3d_jax/checkpoint.py", "experiments/configs.py",
-            "experiments/policy.py", "experiments/learning.py", "experiments/fit.py", "README.md")
-
-
-def _reworked(rel: str) -> bool:
-    return any(rel == p or (p.endswith("/") and rel.startswith(p)) for p in REWORKED)
-
 
 def _files(*dirs: str) -> list[Path]:
     return sorted(p for d in dirs for p in (ROOT / d).rglob("*.py") if "__pycache__" not in p.parts)
@@ -64,11 +49,9 @@ def _module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def _split(violations: list[tuple[str, str]]) -> tuple[list[str], list[str]]:
-    """(violations in files that must pass now, violations in the reworked files), as 'path: message' lines."""
-    ours = [f"{p}: {m}" for p, m in violations if not _reworked(p)]
-    theirs = [f"{p}: {m}" for p, m in violations if _reworked(p)]
-    return ours, theirs
+def _split(violations: list[tuple[str, str]]) -> list[str]:
+    """The violations as 'path: message' lines."""
+    return [f"{p}: {m}" for p, m in violations]
 
 
 def _imported_modules(node: ast.AST) -> list[str]:
@@ -83,7 +66,7 @@ def _imported_modules(node: ast.AST) -> list[str]:
 
 
 @functools.lru_cache(maxsize=None)
-def _experiments_imports() -> tuple[list[str], list[str]]:
+def _experiments_imports() -> list[str]:
     bad = []
     for f in _files(*LIBRARY):
         for node in ast.walk(_tree(f)):
@@ -94,13 +77,8 @@ def _experiments_imports() -> tuple[list[str], list[str]]:
 
 
 def test_library_never_imports_experiments():
-    assert _experiments_imports()[0] == []
+    assert _experiments_imports() == []
 
-
-@pytest.mark.xfail(strict=True, reason="lead: the policy package and pretrain/train.py still import "
-                                       "experiments.configs (issue 13 item 1)")
-def test_library_never_imports_experiments_reworked_files():
-    assert _experiments_imports()[1] == []
 
 
 # ---------------------------------------------------------------------------------------------- import cycles
@@ -204,7 +182,7 @@ def test_library_keeps_no_global_state():
 
 
 @functools.lru_cache(maxsize=None)
-def _long_files() -> tuple[list[str], list[str]]:
+def _long_files() -> list[str]:
     bad = []
     for f in _files(*LIBRARY):
         n = len(f.read_text().splitlines())
@@ -214,7 +192,7 @@ def _long_files() -> tuple[list[str], list[str]]:
 
 
 def test_no_file_over_450_lines():
-    assert _long_files()[0] == []
+    assert _long_files() == []
 
 
 # ---------------------------------------------------------------------------------------------- one definition
@@ -227,7 +205,7 @@ def _defs(files, pattern: str) -> list[tuple[str, str]]:
 
 
 @functools.lru_cache(maxsize=None)
-def _quaternion_helpers() -> tuple[list[str], list[str]]:
+def _quaternion_helpers() -> list[str]:
     """Functions named like a quaternion helper (quat, slerp, or a name the quaternion module exports) defined
     anywhere but the quaternion module."""
     exported = set()
@@ -241,11 +219,8 @@ def _quaternion_helpers() -> tuple[list[str], list[str]]:
 
 
 def test_one_definition_of_each_quaternion_helper():
-    assert _quaternion_helpers()[0] == []
+    assert _quaternion_helpers() == []
 
-
-def test_one_definition_of_each_quaternion_helper_reworked_files():
-    assert _quaternion_helpers()[1] == []
 
 
 def _is_bounds_conversion(node: ast.AST) -> bool:
@@ -266,20 +241,16 @@ def _is_bounds_conversion(node: ast.AST) -> bool:
 
 
 @functools.lru_cache(maxsize=None)
-def _bounds_conversions() -> tuple[list[str], list[str]]:
+def _bounds_conversions() -> list[str]:
     bad = [(_rel(f), f"line {n.lineno}: {ast.unparse(n)}") for f in _files(*LIBRARY) for n in ast.walk(_tree(f))
            if _rel(f) != BOUNDS_MODULE and _is_bounds_conversion(n)]
     return _split(bad)
 
 
 def test_one_bounds_conversion():
-    ours, _ = _bounds_conversions()
-    assert ours == []
+    assert _bounds_conversions() == []
     assert _is_bounds_conversion(ast.parse("np.asarray(cfg.bounds).reshape(2, 3)").body[0].value)  # the rule bites
 
-
-def test_one_bounds_conversion_reworked_files():
-    assert _bounds_conversions()[1] == []
 
 
 @functools.lru_cache(maxsize=None)
@@ -288,8 +259,6 @@ def _train_states() -> list[str]:
             if isinstance(n, ast.ClassDef) and n.name == "TrainState"]
 
 
-@pytest.mark.xfail(strict=True, reason="lead: pretrain/losses.py and policy/train_step.py each define a TrainState "
-                                       "(issue 13 item 2)")
 def test_one_train_state():
     assert len(_train_states()) == 1, _train_states()
 
@@ -325,7 +294,7 @@ def _sections(doc: Path) -> set[str]:
 
 
 @functools.lru_cache(maxsize=None)
-def _citation_problems() -> tuple[list[str], list[str]]:
+def _citation_problems() -> list[str]:
     bad = []
     for f in _text_files():
         rel = _rel(f)
@@ -346,11 +315,8 @@ def _citation_problems() -> tuple[list[str], list[str]]:
 
 def test_cited_documents_exist_and_no_machine_local_paths():
     assert (ROOT / "docs" / "ARCHITECTURE.md").is_file() and (ROOT / "docs" / "PAPER.md").is_file()
-    assert _citation_problems()[0] == []
+    assert _citation_problems() == []
 
-
-def test_cited_documents_exist_reworked_files():
-    assert _citation_problems()[1] == []
 
 
 # ---------------------------------------------------------------------------------------------- config modules

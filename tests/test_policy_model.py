@@ -1,6 +1,6 @@
 """Tests of the GEM3D policy: tokenizer, encoder, PerceiverIO, heads, distillation, train step, agent core.
 
-Tiny shapes on CPU (PolicyConfig.tiny: D=16, p=4 -> 64 tokens, 32 latents x 64, depth 1). The frozen teacher is
+Tiny shapes on CPU (experiments.configs.policy_model("test"): D=16, p=4 -> 64 tokens, 32 latents x 64, depth 1). The frozen teacher is
 a tiny stand-in with the ``Extractor3D`` call signature (rgb, points, valid) -> (F (B, D, D, D, 128), aux).
 Jitted functions are built once per module (fixtures) and reused.
 """
@@ -21,6 +21,8 @@ from gem3d_jax.policy.encoder import ObservationEncoder, VoxelEncoder
 from gem3d_jax.policy.heads import ActionMLP, TranslationHead, spatial_softmax_3d
 from gem3d_jax.policy.model import PolicyConfig, PolicyModel
 from gem3d_jax.policy.perceiver import PerceiverIO, fan_in_uniform
+from experiments.configs import policy_model
+from gem3d_jax import config as config_lib
 
 SENTENCES = ["close the red jar", "take the steak off the grill", "turn left tap", "put the phone on the base"]
 H = W = 12
@@ -85,7 +87,7 @@ def cfg(tok):
     # augment off: the overfit check below is about fitting the labels; augmentation is tested on its own.
     # weight_decay 0: then Adam's first update is -lr * sign(grad) elementwise, so "every parameter moved in step 1"
     # is "every parameter had a nonzero gradient".
-    return PolicyConfig.tiny(vocab_size=tok.vocab_size, lr=3e-3, weight_decay=0.0, augment=False,
+    return policy_model("test", vocab_size=tok.vocab_size, lr=3e-3, weight_decay=0.0, augment=False,
                              total_steps=OVERFIT_STEPS)
 
 
@@ -177,15 +179,15 @@ def test_precomputed_text_features(tok, tmp_path):
 
 # ------------------------------------------------------------------------------------------------ config
 def test_config_validation_and_roundtrip(cfg):
-    assert PolicyConfig.from_dict(cfg.to_dict()) == cfg
+    assert config_lib.from_dict(PolicyConfig, config_lib.to_dict(cfg)) == cfg
     assert (cfg.grid, cfg.num_tokens, cfg.token_dim, cfg.rot_bins) == (4, 64, 32, 72)
-    paper = PolicyConfig.paper()
+    paper = policy_model("paper")
     assert (paper.num_tokens, paper.seq_len, paper.num_latents, paper.latent_dim) == (8000, 8077, 2048, 512)
-    assert PolicyConfig.default().num_tokens == 1728
+    assert policy_model("default").num_tokens == 1728
     with pytest.raises(ValueError, match="divisible"):
-        PolicyConfig.tiny(D=18)
+        policy_model("test", D=18)
     with pytest.raises(ValueError, match="distill"):
-        PolicyConfig.tiny(distill="two_step")
+        policy_model("test", distill="two_step")
     with pytest.raises(KeyError, match="nope"):
         cfg.replace(nope=1)
 
@@ -340,7 +342,7 @@ def test_step_with_augmentation_vmaps_over_seeds(cfg, batch, teacher, init):
 
 
 def test_pretrain_finetune_trains_the_extractor(tok, batch):
-    cfg = PolicyConfig.tiny(vocab_size=tok.vocab_size, distill="pretrain_finetune", action_head="l2")
+    cfg = policy_model("test", vocab_size=tok.vocab_size, distill="pretrain_finetune", action_head="l2")
     with pytest.raises(ValueError, match="extractor"):
         PolicyModel(cfg, rngs=nnx.Rngs(0))
     ext = StandInExtractor(cfg.D, cfg.bounds, rngs=nnx.Rngs(2))

@@ -42,6 +42,7 @@ from gem3d_jax.pretrain import (
     validate_batch,
     vmap_render,
 )
+from experiments.configs import gem3d_model
 
 FAST = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
 cjit = functools.partial(jax.jit, compiler_options=FAST)
@@ -132,7 +133,7 @@ def make_batch(cfg: GEM3DConfig, seeds=(0,), *, empty=()) -> dict:
 
 @pytest.fixture(scope="module")
 def cfg():
-    return GEM3DConfig.tiny()
+    return gem3d_model("test")
 
 
 @pytest.fixture(scope="module")

@@ -1,28 +1,42 @@
 """GEM3D's policy (paper §3.2, App. A.3): PerAct-style voxel tokens, PerceiverIO as latent dynamics, PerAct's discrete
 action heads, and multi-step distillation from the frozen pretrained 3D extractor.
 
-Modules: ``language`` (tokenizer, text encoders), ``encoder`` (observation -> tokens), ``perceiver`` (PerceiverIO),
-``heads`` (translation heatmap, rotation / gripper / collision MLP), ``labels`` (action <-> discrete labels),
-``distill`` (cosine terms, lambda schedule), ``model`` (PolicyConfig, PolicyModel), ``train_step`` (loss, SE(3)
-augmentation, jitted step), ``agent_core`` (pure act function).
+Modules: ``config`` (PolicyConfig and the run schemas; no jax), ``language`` (tokenizer, text encoders), ``encoder``
+(observation -> tokens), ``perceiver`` (PerceiverIO), ``heads`` (translation heatmap, rotation / gripper / collision
+MLP), ``labels`` (action <-> discrete labels), ``distill`` (cosine terms, lambda schedule), ``model``
+(PolicyModel), ``train_step`` (loss, SE(3) augmentation, jitted step), ``data`` (keyframe transitions), ``train``
+(the training run), ``agent_core`` / ``agent`` (acting), ``fit`` (open-loop keyframe fit). The names below are
+re-exported lazily (each module is imported on first use), so that ``gem3d_jax.policy.config`` needs no jax.
 """
 
-from gem3d_jax.policy.agent_core import OBS_KEYS, act, make_act_fn
-from gem3d_jax.policy.distill import DISTILL_MODES, cosine_distance, distill_lambda, distill_terms, teacher_tokens
-from gem3d_jax.policy.labels import ActionLabels, decode_action, decode_logits, encode_action
-from gem3d_jax.policy.language import (LearnedLanguageEncoder, PrecomputedTextFeatures, TextFeatureTable, Tokenizer,
-                                       UnknownWordError, load_text_features)
-from gem3d_jax.policy.model import PolicyConfig, PolicyModel, PolicyOutputs, count_params
-from gem3d_jax.policy.train_step import (BATCH_KEYS, TrainState, augment_batch, check_teacher_config, compute_loss,
-                                         init_train_state, make_optimizer, make_train_step, validate_batch)
+from __future__ import annotations
 
-__all__ = [
-    "OBS_KEYS", "act", "make_act_fn",
-    "DISTILL_MODES", "cosine_distance", "distill_lambda", "distill_terms", "teacher_tokens",
-    "ActionLabels", "decode_action", "decode_logits", "encode_action",
-    "LearnedLanguageEncoder", "PrecomputedTextFeatures", "TextFeatureTable", "Tokenizer", "UnknownWordError",
-    "load_text_features",
-    "PolicyConfig", "PolicyModel", "PolicyOutputs", "count_params",
-    "BATCH_KEYS", "TrainState", "augment_batch", "check_teacher_config", "compute_loss", "init_train_state",
-    "make_optimizer", "make_train_step", "validate_batch",
-]
+import importlib
+
+_EXPORTS: dict[str, tuple[str, ...]] = {
+    "agent_core": ("OBS_KEYS", "act", "make_act_fn"),
+    "config": ("DISTILL_MODES", "EvalConfig", "PolicyConfig", "PolicyDataConfig", "PolicyRun", "PolicyTrainConfig"),
+    "distill": ("cosine_distance", "distill_lambda", "distill_terms", "teacher_tokens"),
+    "labels": ("ActionLabels", "decode_action", "decode_logits", "encode_action"),
+    "language": ("LearnedLanguageEncoder", "PrecomputedTextFeatures", "TextFeatureTable", "Tokenizer",
+                 "UnknownWordError", "load_text_features"),
+    "model": ("PolicyModel", "PolicyOutputs", "count_params"),
+    "train_step": ("BATCH_KEYS", "augment_batch", "check_teacher_config", "compute_loss", "init_train_state",
+                   "make_optimizer", "make_train_step", "validate_batch"),
+}
+_MODULE_OF = {name: mod for mod, names in _EXPORTS.items() for name in names}
+
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name: str):
+    mod = _MODULE_OF.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_MODULE_OF))

@@ -61,7 +61,7 @@ class Agent:
 
     @classmethod
     def load(cls, workdir: str, step: int | None = None) -> "Agent":
-        from experiments.configs import PolicyRun
+        from gem3d_jax.policy.config import PolicyRun
         from gem3d_jax.policy import train as train_lib
 
         d = ckpt_lib.read_config_dict(workdir)
@@ -73,7 +73,7 @@ class Agent:
         extractor = None
         if run.policy.distill == "pretrain_finetune":
             # the structure of the fine-tuned extractor comes from the teacher's config; its weights from our ckpt
-            from experiments.configs import PretrainRun
+            from gem3d_jax.pretrain.config import PretrainRun
             from gem3d_jax.pretrain.train import build_model
 
             with open(os.path.join(workdir, "teacher.json")) as f:

@@ -28,18 +28,9 @@ import numpy as np
 from envs import episodes as ep_lib
 from envs import keyframes as kf_lib
 from gem3d_jax import geometry as geo
+from gem3d_jax.policy.config import PolicyDataConfig  # noqa: F401  (re-exported)
 
 FRONT = "front"
-
-
-@dataclasses.dataclass(frozen=True)
-class PolicyDataConfig:
-    root: str = "data/policy"  # episodes root: root/<task>/episode_*.npz (front or surround8 rig)
-    tasks: tuple[str, ...] = ("meat_on_grill",)
-    max_episodes: int = 20  # per task (paper: 20 demos)
-    demo_augmentation: bool = True  # PerAct's every-10th-frame chains
-    augmentation_every: int = 10
-    episode_length: int = 25  # for the proprio time feature (PerAct / GEM3D evaluation: 25)
 
 
 def _front_index(ep: ep_lib.Episode) -> int:

@@ -27,13 +27,12 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 
+from gem3d_jax.policy.config import DISTILL_MODES, TEACHER_MODES  # noqa: F401  (re-exported)
 from gem3d_jax.policy.encoder import patchify_mean_batch
 
 __all__ = ["DISTILL_MODES", "TEACHER_MODES", "cosine_distance", "distill_lambda", "teacher_tokens",
            "distill_terms", "teacher_token_table"]
 
-DISTILL_MODES = ("multi_step", "single_step", "none", "pretrain_finetune")
-TEACHER_MODES = ("multi_step", "single_step")  # modes that run a frozen teacher
 
 
 def cosine_distance(a: jax.Array, b: jax.Array, eps: float = 1e-8) -> jax.Array:

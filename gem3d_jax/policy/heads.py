@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from gem3d_jax.policy.config import FEATURE_NORMS
 from gem3d_jax.policy.encoder import lrelu
 from gem3d_jax.nn.layers import Conv3D, PatchConvTranspose3D
 from gem3d_jax.policy.perceiver import fan_in_uniform
@@ -29,7 +30,6 @@ __all__ = ["spatial_softmax_3d", "global_max_pool", "pooled_features", "Translat
            "RunningStandardize", "L2_DIM", "FEATURE_NORMS"]
 
 L2_DIM = 9
-FEATURE_NORMS = ("none", "layer", "running")
 
 
 def spatial_softmax_3d(x: jax.Array, temperature: float = 0.01) -> jax.Array:

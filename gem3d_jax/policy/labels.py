@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gem3d_jax import geometry as geo
+from gem3d_jax.policy.config import num_rot_bins  # noqa: F401  (re-exported)
 
 __all__ = ["ActionLabels", "encode_action", "decode_action", "decode_logits", "logits_to_labels", "num_rot_bins",
            "rot_bin_distance", "flat_voxel_index", "voxel_centre", "encode_l2_target", "decode_l2"]
@@ -33,14 +34,6 @@ class ActionLabels(NamedTuple):
     rot_bins: jax.Array
     grip: jax.Array
     coll: jax.Array
-
-
-def num_rot_bins(rot_res_deg: int) -> int:
-    """360 / rot_res_deg; ValueError unless it divides 360 exactly."""
-    if isinstance(rot_res_deg, bool) or not isinstance(rot_res_deg, (int, np.integer)) or rot_res_deg <= 0 \
-            or 360 % rot_res_deg:
-        raise ValueError(f"rot_res_deg must be a positive int dividing 360, got {rot_res_deg!r}")
-    return 360 // int(rot_res_deg)
 
 
 def _bounds(bounds) -> jax.Array:

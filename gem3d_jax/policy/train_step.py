@@ -26,13 +26,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import nnx, struct
+from flax import nnx
 from jax.flatten_util import ravel_pytree
 
 from gem3d_jax import geometry as geo
 from gem3d_jax.policy import labels as lab
 from gem3d_jax.policy.distill import distill_lambda, distill_terms, teacher_tokens
-from gem3d_jax.policy.model import PolicyConfig, PolicyOutputs
+from gem3d_jax.policy.config import PolicyConfig
+from gem3d_jax.policy.model import PolicyOutputs
+from gem3d_jax.trainer import TrainState
 
 __all__ = ["BATCH_KEYS", "TrainState", "make_optimizer", "init_train_state", "augment_batch", "compute_loss",
            "make_train_step", "validate_batch", "check_teacher_config"]
@@ -53,19 +55,6 @@ BATCH_KEYS: dict[str, tuple[tuple[str, ...], str]] = {
     "action_grip": (("B",), "any"),                # gripper open after the keyframe (bool or 0/1)
     "action_coll": (("B",), "any"),                # ignore collisions (bool or 0/1)
 }
-
-
-@struct.dataclass
-class TrainState:
-    """step () int32; params: the policy's nnx.Param state (optimised); rest: its other variables (e.g. a frozen
-    text-feature table); opt_state: optax AdamW state of ``params`` raveled into one flat float32 vector (AdamW is
-    elementwise, so this is the same optimiser; one fused update instead of one per leaf compiles ~3x faster on
-    XLA:CPU and launches fewer kernels on GPU). The teacher is not part of it."""
-
-    step: jax.Array
-    params: Any
-    rest: Any
-    opt_state: Any
 
 
 def lr_schedule(cfg: PolicyConfig):

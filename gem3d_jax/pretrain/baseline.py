@@ -24,47 +24,11 @@ from gem3d_jax import geometry as geo
 from gem3d_jax.metrics import mean_psnr, ssim
 from gem3d_jax.nn.dinov2 import DinoV2ViTS14
 from gem3d_jax.pretrain.losses import mse, render_views
-from gem3d_jax.pretrain.config import Extractor3DConfig, GaussianConfig, GEM3DConfig
+from gem3d_jax.pretrain.config import BaselineConfig, Extractor3DConfig, GaussianConfig, GEM3DConfig  # noqa: F401
 from gem3d_jax.pretrain.extractor import Extractor3D
 from gem3d_jax.pretrain.gaussian_head import GaussianHead
 
 __all__ = ["BaselineConfig", "ManiGaussianBaseline", "baseline_loss", "pick_one_view"]
-
-
-@dataclass(frozen=True)
-class BaselineConfig:
-    """extractor: as GEM3D's (share it for a fair comparison). gaussians: the ResNetFC head (ManiGaussian 512 hidden,
-    5 blocks; scale_max 0.05 is its clamp, scale_init 0.02 its bias). background: compositing colour.
-    chamfer_stage: which gt_points_i its centres are compared with in the metrics (the densest, 3)."""
-
-    extractor: Extractor3DConfig = field(default_factory=Extractor3DConfig)
-    gaussians: GaussianConfig = field(default_factory=lambda: GaussianConfig(scale_init=0.02))
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    chamfer_stage: int = 3
-    log_ssim: bool = True
-
-    @property
-    def D(self) -> int:
-        return self.extractor.D
-
-    @property
-    def bounds(self):
-        return self.extractor.bounds
-
-    def bounds_array(self) -> np.ndarray:
-        return self.extractor.bounds_array()
-
-    @classmethod
-    def from_gem3d(cls, gem3d_cfg, **overrides) -> "BaselineConfig":
-        """The baseline matching a GEM3DConfig (same extractor, same Gaussian head size and background)."""
-        g = dataclasses.replace(gem3d_cfg.gaussians, scale_init=min(0.02, 0.5 * gem3d_cfg.gaussians.scale_max))
-        cfg = cls(extractor=gem3d_cfg.extractor, gaussians=g, background=gem3d_cfg.loss.background,
-                  log_ssim=gem3d_cfg.loss.log_ssim)
-        return dataclasses.replace(cfg, **overrides) if overrides else cfg
-
-    @classmethod
-    def tiny(cls) -> "BaselineConfig":
-        return cls.from_gem3d(GEM3DConfig.tiny())
 
 
 class ManiGaussianBaseline(nnx.Module):

@@ -4,7 +4,9 @@ Frozen dataclasses, one per part: ``Encoder2DConfig`` (2D features), ``Extractor
 ``ReconstructorConfig`` (seeds and Snowflake point recovery), ``GaussianConfig`` (the Gaussian regressor),
 ``LossConfig`` (loss terms, weights, schedules) and ``GEM3DConfig`` (all of them). Every field the paper leaves open
 says so in its comment ("paper: not given") with our value and why (docs/PAPER.md §8 lists them). This module
-imports no jax (command-line ``--help`` stays fast); ``GEM3DConfig.tiny()`` is the test / CPU size.
+imports no jax (command-line ``--help`` stays fast). Also here: ``BaselineConfig`` (the ManiGaussian-style
+reconstruction baseline) and the run schema ``PretrainRun`` with its parts (data, splatting, training loop); the
+presets are built in ``experiments/configs.py``.
 """
 
 from __future__ import annotations
@@ -15,10 +17,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from envs import workspace
+from gem3d_jax.config import CollectConfig
 from gem3d_jax.geometry.bounds import Bounds, bounds_array
 
 __all__ = ["Encoder2DConfig", "Extractor3DConfig", "ReconstructorConfig", "GaussianConfig", "LossConfig",
-           "GEM3DConfig"]
+           "GEM3DConfig", "BaselineConfig", "PretrainDataConfig", "SplatConfig", "PretrainTrainConfig", "PretrainRun"]
 
 
 def _check_positive(name: str, value, allow_zero: bool = False) -> None:
@@ -272,19 +275,91 @@ class GEM3DConfig:
     def replace(self, **kw) -> "GEM3DConfig":
         return dataclasses.replace(self, **kw)
 
+
+# --------------------------------------------------------------------------------------------------------- baseline
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """extractor: as GEM3D's (share it for a fair comparison). gaussians: the ResNetFC head (ManiGaussian 512 hidden,
+    5 blocks; scale_max 0.05 is its clamp, scale_init 0.02 its bias). background: compositing colour.
+    chamfer_stage: which gt_points_i its centres are compared with in the metrics (the densest, 3)."""
+
+    extractor: Extractor3DConfig = field(default_factory=Extractor3DConfig)
+    gaussians: GaussianConfig = field(default_factory=lambda: GaussianConfig(scale_init=0.02))
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    chamfer_stage: int = 3
+    log_ssim: bool = True
+
+    @property
+    def D(self) -> int:
+        return self.extractor.D
+
+    @property
+    def bounds(self):
+        return self.extractor.bounds
+
+    def bounds_array(self) -> np.ndarray:
+        return self.extractor.bounds_array()
+
     @classmethod
-    def tiny(cls, **overrides) -> "GEM3DConfig":
-        """CPU / test size: D = 16, N = 256 input points, 27 seeds -> 54 -> 108 -> 216 points, widths 8-32."""
-        cfg = cls(
-            extractor=Extractor3DConfig(
-                D=16, fps_sample_num=256, min_points=4, unet_channels=(4, 8, 16), feat_dim=32,
-                encoder2d=Encoder2DConfig(out_dim=8, cnn_width=8),
-            ),
-            recon=ReconstructorConfig(
-                d=3, query_dim=32, coarse_heads=2, dca_heads=2, dca_points=4, up_factors=(2, 2, 2),
-                disp_scales=(0.08, 0.04, 0.02), spd_dim=32, n_knn=8,
-            ),
-            gaussians=GaussianConfig(hidden=32, n_blocks=2, combine_layer=2, scale_init=0.02),
-            loss=LossConfig(render_delta=2),
-        )
+    def from_gem3d(cls, gem3d_cfg, **overrides) -> "BaselineConfig":
+        """The baseline matching a GEM3DConfig (same extractor, same Gaussian head size and background)."""
+        g = dataclasses.replace(gem3d_cfg.gaussians, scale_init=min(0.02, 0.5 * gem3d_cfg.gaussians.scale_max))
+        cfg = cls(extractor=gem3d_cfg.extractor, gaussians=g, background=gem3d_cfg.loss.background,
+                  log_ssim=gem3d_cfg.loss.log_ssim)
         return dataclasses.replace(cfg, **overrides) if overrides else cfg
+
+
+
+# --------------------------------------------------------------------------------------------------------- the run
+
+
+@dataclass(frozen=True)
+class PretrainDataConfig:
+    """Where the episodes are and how frames are used."""
+
+    root: str = "data/pretrain"  # episodes root (root/<task>/episode_*.npz, surround8 rig)
+    tasks: tuple[str, ...] = ("close_jar", "meat_off_grill", "turn_tap", "phone_on_base")
+    input_views: str = "all"  # 'all' = front + 8 surrounding (paper: sampled from the recorded views) | 'front'
+    num_sup_views: int = 8  # supervision views per step: 8 / 4 / 2 (evenly spread), 0 = no splatting
+    heldout_episodes: int = 2  # per task, the last episodes (by file order) are held out for evaluation
+    fps_pool: int = 16384  # fused cloud is randomly subsampled to this before FPS (cost bound)
+
+
+@dataclass(frozen=True)
+class SplatConfig:
+    backend: str = "auto"  # 'auto' (GPU kernel where it runs, else tiled XLA) | 'tiled' | 'pallas' | 'dense'
+    tile_capacity: int = 1024  # Gaussians per 16x16 tile list (overflow drops the farthest; counted)
+
+
+@dataclass(frozen=True)
+class PretrainTrainConfig:
+    steps: int = 2000
+    batch_size: int = 1  # per device (paper: 1); the global batch is batch_size x devices
+    devices: int = 0  # data-parallel devices; 0 = all visible
+    fast_compile: bool = True  # on CPU only: XLA backend optimisation level 0 (compiles ~5x faster)
+    lr: float = 1e-4  # paper: AdamW 1e-4
+    weight_decay: float = 1e-4  # paper: not given (optax's AdamW default)
+    repeats: tuple[int, ...] = (4, 3, 2, 1)  # paper: k consecutive steps per scene
+    seed: int = 0
+    log_every: int = 10
+    ckpt_every: int = 500
+    eval_frames: int = 16  # held-out frames evaluated at the end (0 = skip)
+    eval_height: int = 0  # novel-view render size at evaluation (0 = the data's)
+
+
+@dataclass(frozen=True)
+class PretrainRun:
+    """A pretraining run: ``python -m experiments.pretrain`` (its ``config.json``): GEM3D or the ManiGaussian-style
+    baseline."""
+
+    preset: str = "tiny"
+    method: str = "gem3d"  # 'gem3d' | 'manigaussian'
+    workdir: str = "runs/pretrain_tiny"
+    model: GEM3DConfig = field(default_factory=GEM3DConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
+    data: PretrainDataConfig = field(default_factory=PretrainDataConfig)
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    splat: SplatConfig = field(default_factory=SplatConfig)
+    train: PretrainTrainConfig = field(default_factory=PretrainTrainConfig)

@@ -28,18 +28,7 @@ import numpy as np
 
 from envs import episodes as ep_lib
 from gem3d_jax import geometry as geo
-
-
-@dataclasses.dataclass(frozen=True)
-class PretrainDataConfig:
-    """Where the episodes are and how frames are used."""
-
-    root: str = "data/pretrain"  # episodes root (root/<task>/episode_*.npz, surround8 rig)
-    tasks: tuple[str, ...] = ("close_jar", "meat_off_grill", "turn_tap", "phone_on_base")
-    input_views: str = "all"  # 'all' = front + 8 surrounding (paper: sampled from the recorded views) | 'front'
-    num_sup_views: int = 8  # supervision views per step: 8 / 4 / 2 (evenly spread), 0 = no splatting
-    heldout_episodes: int = 2  # per task, the last episodes (by file order) are held out for evaluation
-    fps_pool: int = 16384  # fused cloud is randomly subsampled to this before FPS (cost bound)
+from gem3d_jax.pretrain.config import PretrainDataConfig  # noqa: F401  (re-exported)
 
 
 def _frame_cloud(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, bounds: np.ndarray) -> np.ndarray:

@@ -30,8 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import nnx, struct
+from flax import nnx
 
+from gem3d_jax.trainer import TrainState  # noqa: F401  (the one TrainState; re-exported)
 from gem3d_jax.geometry.camera import Rig
 from gem3d_jax import geometry as geo
 from gem3d_jax.metrics import mean_psnr, ssim
@@ -328,17 +329,6 @@ def repeats_at(step: int, total_steps: int, schedule=(4, 3, 2, 1)) -> int:
 
 # ---------------------------------------------------------------------------------------------------------------
 # Functional train step
-
-
-@struct.dataclass
-class TrainState:
-    """step () int32; params: nnx.State of the trainable parameters; rest: nnx.State of everything else (frozen
-    DINOv2 weights, ...); opt_state: the optax state of ``params``."""
-
-    step: jax.Array
-    params: Any
-    rest: Any
-    opt_state: Any
 
 
 def init_train_state(model: nnx.Module, optimizer: optax.GradientTransformation, trainable=None
