@@ -34,7 +34,9 @@
 #
 # Knobs: PRESET (default), PROTOCOL (single_task), TASKS (the paper's six), METHODS (gem3d,peract; 'all'), SEEDS (0),
 # EPISODES / VAL_EPISODES / MAX_KEYFRAMES / STEPS (the table's defaults), NAME, BUDGET (seconds for the whole command, 560),
-# PRETRAIN_ARGS (overrides for both pretraining runs), GUESS_S (cost assumed for a unit never timed, 240), COMMIT.
+# PRETRAIN_ARGS (overrides for both pretraining runs), TEACHER_S (at most this many seconds of pretraining in this call:
+# the rest of the call goes to the table's units that need no teacher; the teacher resumes next call), TEACHER_BG
+# (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared), GUESS_S (cost assumed for a unit never timed, 240), COMMIT.
 # Checked end to end on CPU (2 cores), three calls each on a fresh copy of the tree with the last call's state.tar:
 # PRESET=tiny TASKS=meat_on_grill METHODS=peract,gem3d STEPS=20 EPISODES=4 VAL_EPISODES=4 MAX_KEYFRAMES=2, then
 # 1) SEEDS=0 BUDGET=580 PRETRAIN_ARGS="--train.steps 10": teacher, 2 policies, 10 evaluations, complete in 330 s;
@@ -98,7 +100,7 @@ for k in $NEED; do
   w=runs/pretrain_$PRESET; [ "$k" = manigaussian ] && w=${w}_manigaussian
   [ -f "$w/export/params.npz" ] || MISSING+=("$k")
 done
-if [ ${#MISSING[@]} -gt 0 ]; then
+train_teachers() {  # pretraining data of the preset's scenes (collected in parallel), then the missing teachers
   read -r ROOT PTASKS NEP H W < <(python3 -c "
 from experiments import configs; from gem3d_jax import config as c; import sys
 r = c.apply_overrides(configs.pretrain_preset('$PRESET'), sys.argv[1:])
@@ -114,12 +116,38 @@ print(r.data.root, ','.join(r.data.tasks), r.collect.episodes, r.collect.height,
   pids=()
   for k in "${MISSING[@]}"; do
     m=(); [ "$k" = manigaussian ] && m=(--method manigaussian)
-    timeout "$(tmo 45)" python3 -m experiments.pretrain --preset "$PRESET" "${m[@]}" --no-eval $PRETRAIN_ARGS \
+    tt=$(tmo 45); [ -n "${TEACHER_S:-}" ] && [ "$TEACHER_S" -lt "$tt" ] && tt=$TEACHER_S
+    timeout "$tt" python3 -m experiments.pretrain --preset "$PRESET" "${m[@]}" --no-eval $PRETRAIN_ARGS \
         > "$LOG/pretrain_$k.txt" 2>&1 &
     pids+=($!)
   done
   i=0
   for p in "${pids[@]}"; do wait "$p"; note "teacher ${MISSING[$i]}: rc $?"; i=$((i + 1)); done
+}
+TPID=
+if [ ${#MISSING[@]} -gt 0 ]; then
+  if [ -n "${TEACHER_BG:-}" ]; then
+    train_teachers & TPID=$!
+    note "teachers ${MISSING[*]}: training in the background, beside the table"
+  else
+    train_teachers
+  fi
+fi
+
+# ---- with TEACHER_S or TEACHER_BG: this call's table leaves out the methods whose teacher is unfinished
+if [ -n "${TEACHER_S:-}${TEACHER_BG:-}" ]; then
+  METHODS=$(python3 - "$METHODS" "$PRESET" <<'EOF'
+import os, sys
+from experiments.table import METHODS
+ms = list(METHODS) if sys.argv[1] == "all" else sys.argv[1].split(",")
+def ready(m):
+    k = METHODS[m][1]
+    w = f"runs/pretrain_{sys.argv[2]}" + ("_manigaussian" if k == "manigaussian" else "")
+    return k is None or os.path.exists(os.path.join(w, "export", "params.npz"))
+print(",".join(m for m in ms if ready(m)))
+EOF
+)
+  note "methods with a finished teacher (or none needed): ${METHODS:-none}"
 fi
 
 # ---- the table: whatever units fit the time left
@@ -129,7 +157,7 @@ args=(--protocol "$PROTOCOL" --preset "$PRESET" --name "$NAME" --methods "$METHO
 [ -n "$VAL_EPISODES" ] && args+=(--val-episodes "$VAL_EPISODES")
 [ -n "$MAX_KEYFRAMES" ] && args+=(--max-keyframes "$MAX_KEYFRAMES")
 [ -n "$STEPS" ] && args+=(--steps "$STEPS")
-if [ "$(left)" -gt 60 ]; then
+if [ -n "$METHODS" ] && [ "$(left)" -gt 60 ]; then
   timeout "$(tmo 25)" python3 -m experiments.table "${args[@]}" --budget-s $(( $(left) - 40 )) \
       > "$LOG/table.txt" 2>&1
   note "table rc $? ($(grep -E '^TABLE' "$LOG/table.txt" | tail -1))"
@@ -139,6 +167,8 @@ fi
 # a table killed by its timeout leaves its outputs one unit behind: rewrite them from the units
 python3 -m experiments.table "${args[@]}" --report-only > "$LOG/table_report.txt" 2>&1
 grep -E '^TABLE|not run yet' "$LOG/table.txt" "$LOG/table_report.txt" 2>/dev/null | tail -1 >> "$TL"
+
+if [ -n "$TPID" ]; then wait "$TPID"; note "background teachers done"; fi
 
 # ---- carry out: one tar of <= 15.5 MiB, in priority order
 python3 - "$NAME" "$PRESET" "$OUT/state.tar" <<'EOF' 2>&1 | tee -a "$TL"

@@ -130,15 +130,22 @@ def collect(
 
     Variations are spread evenly (episode i gets variation i % num_variations); episode i's env key is
     ``fold_in(key(seed), i)``, so a collection is reproducible and resumable (existing files are kept and
-    their episodes skipped).
+    their episodes skipped). Bad arguments raise ConfigError (the domains of ``gem3d_jax.config.CollectConfig``:
+    episodes and batch_size >= 1, an image size of ``IMAGE_SIDE``) before anything is compiled or written.
     """
     import envs as envs_pkg
+    from gem3d_jax.config import CollectConfig, count
+    from gem3d_jax.errors import ConfigError
     from gem3d_jax.progress import progress_bar
 
-    if num_episodes <= 0:
-        raise ValueError(f"--episodes must be positive, got {num_episodes}")
+    try:
+        CollectConfig(episodes=num_episodes, height=height, width=width, batch_size=batch_size, seed=seed)
+    except ConfigError as e:
+        raise e.prefixed("", "CollectConfig") from None
+    if count().check(render_chunk):
+        raise ConfigError("render_chunk", render_chunk, "must be an int >= 1")
     if views not in cameras.RIGS[:2]:
-        raise ValueError(f"--views must be 'front' or 'surround8', got {views!r}")
+        raise ConfigError("views", views, "must be one of 'front', 'surround8'")
     env = env or envs_pkg.load(task)
     rig = cameras.named_rig(views, height, width)
     names = ["front"] if views == "front" else [f"surround_{i}" for i in range(8)] + ["front"]

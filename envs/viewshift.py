@@ -30,6 +30,7 @@ import numpy as np
 
 from envs import cameras, workspace
 from envs.cameras import Rig
+from gem3d_jax.errors import ConfigError
 
 __all__ = ["ViewShift", "MIN_DISTANCE", "MAX_ELEVATION_DEG", "shifted_eye", "shifted_pose", "shifted_rig",
            "shifted_rigs", "front_spherical"]
@@ -65,13 +66,19 @@ def front_spherical() -> tuple[float, float, float]:
 
 def _check(shift: ViewShift) -> tuple[float, float, float]:
     az0, el0, r0 = front_spherical()
+    for name, v in (("azimuth_deg", shift.azimuth_deg), ("elevation_deg", shift.elevation_deg),
+                    ("distance_m", shift.distance_m)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not math.isfinite(float(v)):
+            raise ConfigError(name, v, "must be a finite number")
     el, r = el0 + float(shift.elevation_deg), r0 + float(shift.distance_m)
     if not 0.0 < el < MAX_ELEVATION_DEG:
-        raise ValueError(f"elevation shift {shift.elevation_deg:+g} deg puts the front camera at {el:g} deg elevation; "
-                         f"it must stay in (0, {MAX_ELEVATION_DEG:g}) (shift in ({-el0:g}, {MAX_ELEVATION_DEG - el0:g}))")
+        raise ConfigError("elevation_deg", shift.elevation_deg,
+                          f"must be in ({-el0:g}, {MAX_ELEVATION_DEG - el0:g}) degrees: the shifted front camera "
+                          f"would be at {el:g} deg elevation, outside (0, {MAX_ELEVATION_DEG:g})")
     if r < MIN_DISTANCE:
-        raise ValueError(f"distance shift {shift.distance_m:+g} m puts the front camera {r:g} m from the look-at point; "
-                         f"it must be >= {MIN_DISTANCE} m (shift >= {MIN_DISTANCE - r0:+g})")
+        raise ConfigError("distance_m", shift.distance_m,
+                          f"must be >= {MIN_DISTANCE - r0:+g} m: the shifted front camera would be {r:g} m from the "
+                          f"look-at point, nearer than {MIN_DISTANCE} m")
     return az0, el, r
 
 

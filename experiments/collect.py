@@ -14,7 +14,10 @@ from __future__ import annotations
 import argparse
 import sys
 
+from gem3d_jax.errors import cli
 
+
+@cli
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, help="a task name, a comma list, 'all' or 'all-pretrain'")
@@ -27,7 +30,14 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-seg", action="store_true", help="do not store segmentation")
     args = p.parse_args(argv)
+    from gem3d_jax.config import CollectConfig
+    from gem3d_jax.errors import ConfigError, as_flag
 
+    try:  # the domains of a run's collection settings, before anything is compiled or written
+        CollectConfig(episodes=args.episodes, height=args.height, width=args.width, batch_size=args.batch_size,
+                      seed=args.seed)
+    except ConfigError as e:
+        raise as_flag(e.prefixed("", "CollectConfig")) from None
     from envs.rollout import enable_compilation_cache
 
     enable_compilation_cache()

@@ -14,6 +14,7 @@ import dataclasses
 from dataclasses import replace
 
 from gem3d_jax.config import CollectConfig
+from gem3d_jax.errors import UnknownNameError
 from gem3d_jax.policy.config import EvalConfig, PolicyConfig, PolicyDataConfig, PolicyRun, PolicyTrainConfig
 from gem3d_jax.pretrain.config import (
     BaselineConfig,
@@ -34,7 +35,7 @@ __all__ = ["PRESETS", "pretrain_preset", "policy_preset", "gem3d_model", "policy
            "CollectConfig", "EvalConfig", "PolicyRun", "PolicyTrainConfig", "PretrainRun", "PretrainTrainConfig",
            "SplatConfig"]
 
-PRESETS = ("tiny", "default", "paper")
+PRESETS = ("tiny", "small", "default", "paper")
 
 
 # ------------------------------------------------------------------------------------------------ model sizes
@@ -61,7 +62,7 @@ def gem3d_model(name: str, **overrides) -> GEM3DConfig:
     elif name == "default":
         cfg = GEM3DConfig()
     else:
-        raise ValueError(f"unknown GEM3D model size {name!r}; choose 'test', 'tiny' or 'default'")
+        raise UnknownNameError("model size", name, "must be one of 'test', 'tiny', 'default'")
     return dataclasses.replace(cfg, **overrides) if overrides else cfg
 
 
@@ -78,7 +79,7 @@ def policy_model(name: str, **overrides) -> PolicyConfig:
                       latent_dim_head=64, total_steps=12000),
     }
     if name not in base:
-        raise ValueError(f"unknown policy size {name!r}; choose one of {sorted(base)}")
+        raise UnknownNameError("policy size", name, f"must be one of {', '.join(map(repr, sorted(base)))}")
     return PolicyConfig(**{**base[name], **overrides})
 
 
@@ -115,6 +116,17 @@ def pretrain_preset(name: str) -> PretrainRun:
             # training-mean cloud); at 1e-3 held-out Chamfer falls ~5x below it (measured, tests/test_pipeline.py).
             train=PretrainTrainConfig(steps=100, lr=1e-3, log_every=10, ckpt_every=50, eval_frames=8),
         )
+    if name == "small":
+        # The tiny teacher's sizes (D = 32, 2 cm voxels) on the scenes of the small policy runs: 64x64 views, 20
+        # episodes per task. Chosen to train in minutes on one GPU and in about an hour on 2 CPU cores.
+        model = _tiny_gem3d(TINY_D)
+        return PretrainRun(
+            preset="small", workdir="runs/pretrain_small", model=model, baseline=BaselineConfig.from_gem3d(model),
+            data=PretrainDataConfig(root="runs/data_small/surround8",
+                                    tasks=("meat_off_grill", "phone_on_base", "turn_tap"), heldout_episodes=2),
+            collect=CollectConfig(episodes=20, height=64, width=64, batch_size=20),
+            train=PretrainTrainConfig(steps=2000, lr=1e-3, log_every=25, ckpt_every=500, eval_frames=16),
+        )
     if name == "default":
         # D=48, N=2048, U-Net (8,16,32,64) -> 128, d=7 seeds, r=(2,2,4): 343 -> 5488 points; rendering from 40%.
         model = GEM3DConfig(loss=LossConfig(render_delta=1200))
@@ -136,23 +148,48 @@ def pretrain_preset(name: str) -> PretrainRun:
             collect=CollectConfig(episodes=50, height=128, width=128, batch_size=64),
             train=PretrainTrainConfig(steps=100_000, log_every=100, ckpt_every=5000, eval_frames=64),
         )
-    raise ValueError(f"unknown preset {name!r}; choose one of {list(PRESETS)}")
+    raise UnknownNameError("preset", name, f"must be one of {', '.join(map(repr, PRESETS))}")
 
 
 def policy_preset(name: str) -> PolicyRun:
     if name == "tiny":
-        # lr 1e-3 (paper: 1e-4): the smoke preset must fit its few demonstrations in 300 CPU steps.
+        # lr above the paper's 1e-4: the smoke preset must fit its few demonstrations in 300 CPU steps.
         # No SE(3) augmentation: with 6 demonstrations and 600 samples, learning yaw/shift invariance is out of
         # reach and the heads stay at their prior (1% of training keyframes within 1 voxel, measured); without
         # it they fit their training keyframes, which is what the CPU preset checks. default/paper augment.
+        # lr 3e-3 with a cosine schedule and the learning study's options (see the small preset below): 600 steps
+        # fit 49% of the training keyframes within 1 voxel and +-1 bin, against 27% with PerAct's settings and a
+        # constant 1e-3 (seed 0, results/policy_learning.md).
         pol = policy_model("test", D=TINY_D, patch=4, total_steps=300, voxel_dim=8, final_dim=8, teacher_dim=16,
-                                upsample="transpose", lr=1e-3, augment=False)
+                           upsample="transpose", lr=3e-3, augment=False, lr_schedule="cosine", warmup_frac=0.05,
+                           trans_label_sigma=1.0, rot_label_sigma=1.0, pos_init_std=0.02, head_norm="running",
+                           decoder_residual=True)
         return PolicyRun(
             preset="tiny", workdir="runs/policy_tiny", policy=pol,
             data=PolicyDataConfig(root="runs/data_tiny/front", max_episodes=6),
             collect=CollectConfig(episodes=6, height=32, width=32, batch_size=6),
             train=PolicyTrainConfig(steps=300, batch_size=2, log_every=20),
             eval=EvalConfig(episodes=4, max_keyframes=10, shifts=("none",), batch_size=4),
+        )
+    if name == "small":
+        # The first preset meant to act: 20 demonstrations at 64x64, SE(3) augmentation on, D = 32 (2 cm voxels,
+        # where the oracle agent keeps the experts' success). Its optimisation options are the ones the learning
+        # study chose (results/policy_learning.md; each is off in PerAct / the paper): a cosine lr with 5% warm-up,
+        # label smoothing of 1 voxel / 1 bin, a positional encoding initialised at std 0.02 (PerAct: 1, which
+        # drowns the scene content of the tokens), running standardisation of the heads' pooled features and
+        # Perceiver IO's decoder query residual.
+        pol = policy_model("test", D=TINY_D, patch=4, voxel_dim=16, final_dim=16, teacher_dim=16, num_latents=64,
+                           latent_dim=128, depth=2, head_hidden=128, total_steps=3000, lr=1e-3,
+                           lr_schedule="cosine", warmup_frac=0.05, trans_label_sigma=1.0, rot_label_sigma=1.0,
+                           pos_init_std=0.02, head_norm="running", decoder_residual=True, augment=True)
+        return PolicyRun(
+            preset="small", workdir="runs/policy_small", policy=pol,
+            data=PolicyDataConfig(root="runs/data_small/front", max_episodes=20),
+            collect=CollectConfig(episodes=20, height=64, width=64, batch_size=20),
+            # checkpoints every 20% so that a killed run (a CPU run of hours) resumes; the table evaluates only the
+            # 80% and final ones
+            train=PolicyTrainConfig(steps=3000, batch_size=8, log_every=50, save_fractions=(0.2, 0.4, 0.6, 0.8, 1.0)),
+            eval=EvalConfig(episodes=25, max_keyframes=10, shifts=("none", "moderate", "large"), batch_size=25),
         )
     if name == "default":
         pol = policy_model("default", total_steps=2000)
@@ -172,7 +209,7 @@ def policy_preset(name: str) -> PolicyRun:
             train=PolicyTrainConfig(steps=12000, batch_size=1, log_every=100),
             eval=EvalConfig(episodes=100, max_keyframes=25, shifts=("none", "moderate", "large"), batch_size=100),
         )
-    raise ValueError(f"unknown preset {name!r}; choose one of {list(PRESETS)}")
+    raise UnknownNameError("preset", name, f"must be one of {', '.join(map(repr, PRESETS))}")
 
 
 def with_workdir(cfg, workdir: str):

@@ -26,6 +26,8 @@ import os
 import sys
 import time
 
+from gem3d_jax.errors import ConfigError, UnknownNameError, cli
+
 _ENVS: dict = {}  # task -> env, so repeated evaluations in one process share its compiled functions
 _AGENTS: dict = {}  # (checkpoint, step) -> Agent, the most recent few (each holds a compiled act function)
 _MAX_AGENTS = 2
@@ -53,7 +55,7 @@ def make_agent(kind: str, checkpoint: str | None, env, D: int | None = None, ste
 
     if kind == "policy":
         if not checkpoint:
-            raise ValueError("--checkpoint is required for --agent policy")
+            raise ConfigError("--checkpoint", checkpoint, "is required for --agent policy (a policy run directory)")
         k = (os.path.abspath(checkpoint), step)
         if k not in _AGENTS:
             while len(_AGENTS) >= _MAX_AGENTS:
@@ -64,7 +66,7 @@ def make_agent(kind: str, checkpoint: str | None, env, D: int | None = None, ste
         return OracleAgent(env, workspace.bounds_array(), D or _preset_D())
     if kind == "random":
         return RandomAgent(workspace.bounds_array(), D or _preset_D())
-    raise ValueError(f"unknown agent {kind!r}; choose policy, oracle or random")
+    raise UnknownNameError("--agent", kind, "must be one of 'policy', 'oracle', 'random'")
 
 
 def evaluate_checkpoint(checkpoint, task, shift="none", *, episodes=10, max_keyframes=25, batch_size=16, seed=1000,
@@ -96,7 +98,7 @@ def evaluate_checkpoint(checkpoint, task, shift="none", *, episodes=10, max_keyf
             "episodes": int(len(r.successes)), "success": r.rate, "ci_low": lo, "ci_high": hi,
             "successes": [int(x) for x in r.successes], "seed": int(seed), "max_keyframes": int(max_keyframes),
             "mean_keyframes": float(r.steps.mean()), "azimuths": r.azimuths.tolist(),
-            "wall_s": round(time.perf_counter() - t0, 2)}
+            "diverged": int(sum(r.diverged)) if r.diverged is not None else 0, "wall_s": round(time.perf_counter() - t0, 2)}
 
 
 def _is_number(s) -> bool:
@@ -118,7 +120,7 @@ def _floats(s: str, flag: str) -> list[float]:
     try:
         return [float(a) for a in s.split(",") if a.strip()]
     except ValueError:
-        raise SystemExit(f"{flag} {s!r}: expected a comma list of numbers")
+        raise ConfigError(flag, s, "must be a comma list of numbers") from None
 
 
 def parse(argv):
@@ -159,18 +161,55 @@ def parse(argv):
     return args
 
 
+def check_args(args, ckpts) -> None:
+    """The door: every argument and every --checkpoint folder is checked before an env, agent or program is built
+    (ConfigError / DataError naming the flag or the folder)."""
+    from envs.tasks import task_class
+    from gem3d_jax import config as config_lib
+    from gem3d_jax import rundir
+    from gem3d_jax.evaluation import check_arguments
+
+    task_class(args.task)  # UnknownNameError listing the tasks
+    if args.agent == "policy":
+        for ck in ckpts:
+            if not ck:
+                raise ConfigError("--checkpoint", ck, "is required for --agent policy (a policy run directory)")
+            rundir.read_run(ck, "policy")  # a pretraining directory says so
+    if args.D is not None and config_lib.count(4, 160).check(args.D):
+        raise ConfigError("--D", args.D, config_lib.count(4, 160).check(args.D))
+    if args.step is not None and config_lib.count(0).check(args.step):
+        raise ConfigError("--step", args.step, "must be an int >= 0 (a saved checkpoint step)")
+    size = args.height or 64
+    azimuths = _floats(args.sweep, "--sweep") if args.sweep else [args.azimuth if args.azimuth is not None else 0.0]
+    elevations = _floats(args.sweep_elevation, "--sweep-elevation") if args.sweep_elevation else [args.elevation]
+    flags = {"num_episodes": "--episodes", "max_keyframes": "--max-keyframes", "batch_size": "--batch-size",
+             "seed": "--seed", "height": "--height", "width": "--height", "shift": "--azimuth" if not args.sweep
+             else "--sweep", "elevation_deg": "--elevation" if not args.sweep_elevation else "--sweep-elevation",
+             "distance_m": "--distance"}
+    try:
+        for a in azimuths:
+            for el in elevations:
+                check_arguments(num_episodes=args.episodes, height=size, width=size, max_keyframes=args.max_keyframes,
+                                batch_size=args.batch_size, seed=args.seed, shift=a, elevation_deg=el,
+                                distance_m=args.distance)
+    except ConfigError as e:
+        raise ConfigError(flags.get(e.field, e.field), e.value, e.allowed) from None
+
+
+@cli
 def main(argv=None) -> int:
     args = parse(argv)
+    ckpts = [c for c in (args.checkpoint or "").split(",") if c] or [None]
+    check_args(args, ckpts)
     from envs.rollout import enable_compilation_cache
 
     enable_compilation_cache()
     kw = dict(episodes=args.episodes, max_keyframes=args.max_keyframes, batch_size=args.batch_size, seed=args.seed,
               step=args.step, agent=args.agent, D=args.D, height=args.height)
-    ckpts = [c for c in (args.checkpoint or "").split(",") if c] or [None]
     labels = [s for s in (args.labels or "").split(",") if s] or [os.path.basename(os.path.normpath(c or args.agent))
                                                                   for c in ckpts]
     if len(labels) != len(ckpts):
-        raise SystemExit(f"--labels names {len(labels)} panels, --checkpoint gives {len(ckpts)}")
+        raise ConfigError("--labels", args.labels, f"must name {len(ckpts)} panel(s), one per --checkpoint")
     if args.sweep:
         out = args.out or f"sweep_{args.task}.json"
         azs = _floats(args.sweep, "--sweep")
@@ -192,7 +231,7 @@ def main(argv=None) -> int:
         args.out = out
     else:
         if len(ckpts) > 1:
-            raise SystemExit("several --checkpoint folders need --sweep")
+            raise ConfigError("--checkpoint", args.checkpoint, "may name several folders only with --sweep")
         shift = args.azimuth if args.azimuth is not None else args.shift
         rows = [evaluate_checkpoint(ckpts[0], args.task, shift, strip=args.strip, elevation=args.elevation,
                                     distance=args.distance, **kw)]

@@ -21,6 +21,8 @@ import platform
 import sys
 import time
 
+from gem3d_jax.errors import ConfigError, cli
+
 RANDOM_KEYFRAMES = 5  # keyframes of a random episode (the negative baseline)
 
 
@@ -220,6 +222,7 @@ def write_outputs(out: str, rows: list[dict], base: dict | None, command: str, d
     os.replace(tmp, out + ".md")
 
 
+@cli
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", default="all", help="comma list of task names, or 'all' (the six paper tasks)")
@@ -231,8 +234,10 @@ def main(argv=None) -> int:
     p.add_argument("--no-baseline", action="store_true", help="skip the pick_block timing baseline")
     p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
     args = p.parse_args(argv)
-    if args.episodes < 1 or args.batch < 1:
-        raise ValueError(f"--episodes and --batch must be >= 1, got {args.episodes}, {args.batch}")
+    for flag, v, lo in (("--episodes", args.episodes, 1), ("--batch", args.batch, 1), ("--random", args.random, 0),
+                        ("--seed", args.seed, 0)):
+        if v < lo:
+            raise ConfigError(flag, v, f"must be an int >= {lo}")
 
     from envs import rollout, tasks
 

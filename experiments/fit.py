@@ -15,7 +15,10 @@ import json
 import os
 import sys
 
+from gem3d_jax.errors import ConfigError, MissingDataError, cli
 
+
+@cli
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, help="policy run directory")
@@ -23,17 +26,23 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="write a markdown table here (and the rows as .json beside it)")
     args = p.parse_args(argv)
     from gem3d_jax import checkpoint as ckpt_lib
+    from gem3d_jax import rundir
+
+    rundir.read_run(args.checkpoint, "policy")  # MissingDataError / DataError naming the folder and what it is
+    if not os.path.isdir(os.path.join(args.checkpoint, "ckpt")):
+        raise MissingDataError(f"--checkpoint {args.checkpoint}: no checkpoint saved yet (no ckpt/ folder)")
+    with ckpt_lib.Checkpointer(args.checkpoint) as ck:
+        saved = ck.all_steps()
+    try:
+        steps = [int(s) for s in args.steps.split(",") if s.strip()] if args.steps else saved
+    except ValueError:
+        raise ConfigError("--steps", args.steps, "must be a comma list of checkpoint steps") from None
+    bad = [s for s in steps if s not in saved]
+    if bad:
+        raise ConfigError("--steps", bad, f"must be saved steps: {args.checkpoint} has checkpoints at {saved}")
     from gem3d_jax.policy.agent import Agent
     from gem3d_jax.policy.fit import training_fit
 
-    if not os.path.exists(os.path.join(args.checkpoint, "config.json")):
-        raise SystemExit(f"--checkpoint {args.checkpoint}: no policy run there (config.json missing)")
-    with ckpt_lib.Checkpointer(args.checkpoint) as ck:
-        saved = ck.all_steps()
-    steps = [int(s) for s in args.steps.split(",")] if args.steps else saved
-    bad = [s for s in steps if s not in saved]
-    if bad:
-        raise SystemExit(f"--steps {bad}: {args.checkpoint} has checkpoints at {saved}")
     rows = []
     for s in steps:
         r = training_fit(Agent.load(args.checkpoint, s))

@@ -21,6 +21,8 @@ import json
 import os
 import sys
 
+from gem3d_jax.errors import ConfigError, cli
+
 HELDOUT_SEED = 1
 
 
@@ -148,21 +150,30 @@ def plot(out: str, dirs: list[str]) -> None:
     print(f"wrote {out}")
 
 
+@cli
 def main(argv=None) -> int:
     args, rest = _parse(sys.argv[1:] if argv is None else argv)
     if args.plot:
         if len(args.plot) < 2:
-            raise SystemExit("--plot OUT.png DIR [DIR ...]")
+            raise ConfigError("--plot", args.plot, "must give OUT.png and at least one run directory")
         plot(args.plot[0], args.plot[1:])
         return 0
     from envs.rollout import enable_compilation_cache
     from experiments.policy import parse as policy_parse
 
-    enable_compilation_cache()
-    if args.steps < 1 or args.evals < 1:
-        raise SystemExit(f"--steps and --evals must be >= 1, got {args.steps}, {args.evals}")
+    for flag, v, lo in (("--steps", args.steps, 1), ("--evals", args.evals, 1), ("--heldout", args.heldout, 0)):
+        if v < lo:
+            raise ConfigError(flag, v, f"must be an int >= {lo}")
+    if args.evals > args.steps:
+        raise ConfigError("--evals", args.evals, f"must be <= --steps={args.steps} (one checkpoint per evaluation)")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        raise ConfigError("--seeds", args.seeds, "must be a comma list of ints") from None
+    if not seeds or min(seeds) < 0:
+        raise ConfigError("--seeds", args.seeds, "must list at least one seed, each >= 0")
     _, run = policy_parse(rest)
-    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    enable_compilation_cache()
     name = args.name or f"{'-'.join(run.data.tasks)}_{run.policy.distill}"
     out_dir = os.path.join("runs", "learning", name)
     os.makedirs(out_dir, exist_ok=True)

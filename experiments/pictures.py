@@ -11,7 +11,10 @@ import argparse
 import os
 import sys
 
+from gem3d_jax.errors import cli
 
+
+@cli
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="docs/tasks")
@@ -19,6 +22,13 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tasks", default="all")
     args = p.parse_args(argv)
+    from envs import tasks as task_lib
+    from gem3d_jax.config import check_image_size
+
+    check_image_size(args.size, args.size, ("--size", "--size"))
+    names = list(task_lib.ALL_TASKS) if args.tasks == "all" else [t.strip() for t in args.tasks.split(",") if t.strip()]
+    for t in names:
+        task_lib.task_class(t)  # UnknownNameError listing the tasks, before anything is rendered or written
     os.environ.setdefault("MPLBACKEND", "Agg")
     import jax
     import matplotlib.pyplot as plt
@@ -27,7 +37,7 @@ def main(argv=None) -> int:
     import envs
     from envs import cameras
 
-    tasks = list(envs.ALL_TASKS) if args.tasks == "all" else args.tasks.split(",")
+    tasks = names
     os.makedirs(args.out, exist_ok=True)
     rig = cameras.named_rig("surround8", args.size, args.size)
     for t in tasks:

@@ -17,12 +17,15 @@ import dataclasses
 import os
 import sys
 
+from experiments.configs import PRESETS
+from gem3d_jax.errors import cli
+
 
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default=None)
     p.add_argument("--tasks", default=None, help="comma list: one multi-task policy")
-    p.add_argument("--preset", default="tiny", choices=["tiny", "default", "paper"])
+    p.add_argument("--preset", default="tiny", choices=PRESETS, help="experiments/configs.py (default: %(default)s)")
     p.add_argument("--workdir", default=None)
     p.add_argument("--teacher", default=None, help="pretraining run directory")
     p.add_argument("--no-eval", action="store_true")
@@ -33,10 +36,10 @@ def parse(argv):
     run = configs.policy_preset(args.preset)
     tasks = args.tasks or args.task or "meat_on_grill"
     tasks = tuple(t.strip() for t in tasks.split(",") if t.strip())
-    import envs
+    from envs.tasks import task_class
 
     for t in tasks:
-        envs.load(t)  # unknown task: KeyError listing the tasks, before any work
+        task_class(t)  # an unknown task: UnknownNameError listing the tasks, before any work
     run = dataclasses.replace(run, data=dataclasses.replace(run.data, tasks=tasks))
     run = config_lib.apply_overrides(run, rest)
     if args.teacher:
@@ -48,20 +51,26 @@ def parse(argv):
     return args, run
 
 
+@cli
 def main(argv=None) -> int:
-    from envs.rollout import enable_compilation_cache
+    args, run = parse(sys.argv[1:] if argv is None else argv)  # a bad value stops here, before anything is written
+    from envs.rollout import enable_compilation_cache  # (after parsing: --help needs no jax)
 
     enable_compilation_cache()
-    args, run = parse(sys.argv[1:] if argv is None else argv)
     from experiments import prepare
     from gem3d_jax.policy import train as train_lib
 
     run = prepare.policy_run(run)
     summary = train_lib.train(run)
-    l = summary["last"] or {}
-    print(f"trained {summary['steps']} steps on {summary['transitions']} transitions in {summary['wall_s']:.1f} s; "
-          f"loss {l.get('loss', float('nan')):.3f}, translation acc (+-1 voxel) {l.get('acc_trans_1vox', float('nan')):.2f},"
-          f" rotation acc (+-1 bin) {l.get('acc_rot', float('nan')):.2f}; workdir {run.workdir}", flush=True)
+    if summary["already_finished"]:
+        print(f"already trained ({summary['steps']} steps); workdir {run.workdir}", flush=True)
+    else:
+        l = summary["last"]
+        nan = float("nan")
+        print(f"trained {summary['done']} steps (to step {summary['steps']}) on {summary['transitions']} transitions "
+              f"in {summary['wall_s']:.1f} s; loss {l['loss']:.3f}, translation acc (+-1 voxel) "
+              f"{l.get('acc_trans_1vox', nan):.2f}, rotation acc (+-1 bin) {l.get('acc_rot', nan):.2f}; "
+              f"workdir {run.workdir}", flush=True)
     if not args.no_eval and run.eval.episodes > 0:
         from experiments.evaluate import evaluate_checkpoint
         from gem3d_jax.checkpoint import write_json_atomic

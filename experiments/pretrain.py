@@ -17,10 +17,13 @@ import json
 import os
 import sys
 
+from experiments.configs import PRESETS
+from gem3d_jax.errors import cli
+
 
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="tiny", choices=["tiny", "default", "paper"])
+    p.add_argument("--preset", default="tiny", choices=PRESETS, help="experiments/configs.py (default: %(default)s)")
     p.add_argument("--method", default=None, choices=["gem3d", "manigaussian"])
     p.add_argument("--workdir", default=None)
     p.add_argument("--no-eval", action="store_true")
@@ -39,20 +42,24 @@ def parse(argv):
     return args, run
 
 
+@cli
 def main(argv=None) -> int:
-    from envs.rollout import enable_compilation_cache
+    args, run = parse(sys.argv[1:] if argv is None else argv)  # a bad value stops here, before anything is written
+    from envs.rollout import enable_compilation_cache  # (after parsing: --help needs no jax)
 
     enable_compilation_cache()
-    args, run = parse(sys.argv[1:] if argv is None else argv)
     from experiments import prepare
     from gem3d_jax.pretrain import train as train_lib
 
     prepare.pretrain_data(run)
     summary = train_lib.train(run)
-    f, l = summary["first"] or {}, summary["last"] or {}
-    key = "rec" if "rec" in l else "mse"
-    print(f"trained {summary['steps']} steps in {summary['wall_s']:.1f} s; {key}: {f.get(key, float('nan')):.4g} -> "
-          f"{l.get(key, float('nan')):.4g}; workdir {run.workdir}", flush=True)
+    if summary["already_finished"]:
+        print(f"already trained ({summary['steps']} steps); workdir {run.workdir}", flush=True)
+    else:
+        f, l = summary["first"], summary["last"]
+        key = "rec" if "rec" in l else "mse"
+        print(f"trained {summary['done']} steps (to step {summary['steps']}) in {summary['wall_s']:.1f} s; {key}: "
+              f"{f[key]:.4g} -> {l[key]:.4g}; workdir {run.workdir}", flush=True)
     if not args.no_eval and run.train.eval_frames > 0:
         from gem3d_jax.checkpoint import write_json_atomic
         from gem3d_jax.pretrain import evaluate

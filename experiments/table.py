@@ -67,6 +67,8 @@ import sys
 import time
 import uuid
 
+from gem3d_jax.errors import ConfigError, DataError, MissingDataError, UnknownNameError, cli
+
 # ------------------------------------------------------------------------------------------------ constants
 
 METHODS = {  # name: (policy distill mode, teacher kind or None)
@@ -149,7 +151,7 @@ FIELDS = ["protocol", "name", "preset", "method", "seed", "scope", "task", "spli
           "train_wall_s", "policy_dir", "device", "commit", "command", "date"]
 
 
-class UnitMismatch(SystemExit):
+class UnitMismatch(DataError):
     """A unit on disk was written under other settings than this run's."""
 
 
@@ -349,7 +351,7 @@ class Table:
         try:
             self.base = configs.policy_preset(self.preset)
         except ValueError as e:  # an unknown preset: the message names the presets
-            raise SystemExit(f"--preset {self.preset}: {e}")
+            raise UnknownNameError("--preset", self.preset, f"must be one of {', '.join(configs.PRESETS)}") from None
         self.tasks = tuple(args.tasks)
         self.methods = tuple(args.methods)
         self.seeds = tuple(args.seeds)
@@ -371,8 +373,8 @@ class Table:
         self.stopped = None  # why the run stopped early
         self.keys = self._keys()
         if self.val_seed == self.report_seed:
-            raise SystemExit(f"--val-seed and --report-seed are both {self.val_seed}: the validation and reported "
-                             f"episodes would be the same")
+            raise ConfigError("--val-seed", self.val_seed, "must differ from --report-seed (the validation and "
+                                                           "reported episodes would be the same)")
 
     # ---------------------------------------------------------------- plan
     def _keys(self) -> list:
@@ -482,7 +484,8 @@ class Table:
             return rec
         # train (or retrain: the unit exists but its checkpoints are gone, e.g. a new GPU call)
         if src:
-            raise SystemExit(f"--use-policy {key.method}:{key.scope}:{key.seed}={src}: no finished training there")
+            raise MissingDataError(f"--use-policy {key.method}:{key.scope}:{key.seed}={src}: no finished training "
+                                   "there")
         kind = METHODS[key.method][1]
         if kind is not None and not self.ensure_teacher(kind):
             return None
@@ -546,7 +549,7 @@ class Table:
         cfg = ckpt_lib.read_config_dict(workdir)
         distill = cfg["policy"]["distill"]
         if distill != METHODS[key.method][0] or tuple(cfg["data"]["tasks"]) != tuple(key.tasks):
-            raise SystemExit(f"{workdir}: a policy of distill={distill!r} on {cfg['data']['tasks']}, not "
+            raise DataError(f"{workdir}: a policy of distill={distill!r} on {cfg['data']['tasks']}, not "
                              f"{key.method} ({METHODS[key.method][0]}) on {list(key.tasks)}")
         teacher_kind = None
         tj = os.path.join(workdir, "teacher.json")
@@ -554,8 +557,8 @@ class Table:
             with open(tj) as f:
                 teacher_kind = json.load(f)["config"].get("method", "gem3d")
         if METHODS[key.method][1] not in (None, teacher_kind):
-            raise SystemExit(f"{workdir}: distilled from a {teacher_kind!r} teacher, {key.method} needs "
-                             f"{METHODS[key.method][1]!r}")
+            raise DataError(f"{workdir}: distilled from a {teacher_kind!r} teacher, {key.method} needs "
+                            f"{METHODS[key.method][1]!r}")
         T = int(cfg["train"]["steps"])
         if not adopted and T != self.steps:
             raise UnitMismatch(f"{workdir} holds a policy trained for {T} steps, this run asks {self.steps}: rerun with "
@@ -572,8 +575,8 @@ class Table:
         demos = demonstration_seeds(cfg)
         for name, s in (("validation", self.val_seed), ("reported", self.report_seed)):
             if any(s in d["seeds"] for d in demos.values()):
-                raise SystemExit(f"{workdir}: its demonstrations were collected with env seed {s}, the {name} "
-                                 f"episodes' seed: choose another --{'val' if name == 'validation' else 'report'}-seed")
+                raise DataError(f"{workdir}: its demonstrations were collected with env seed {s}, the {name} "
+                                f"episodes' seed: choose another --{'val' if name == 'validation' else 'report'}-seed")
         return self._stamp({
             "kind": "policy", "spec": self._policy_spec(key), "workdir": workdir, "steps": steps, "train_steps": T,
             "train_id": uuid.uuid4().hex[:12], "adopted": adopted, "preset": cfg.get("preset"),
@@ -1187,6 +1190,7 @@ def parse(argv):
     return args
 
 
+@cli
 def main(argv=None) -> int:
     t0 = time.perf_counter()
     argv = sys.argv[1:] if argv is None else list(argv)

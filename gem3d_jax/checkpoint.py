@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
+import time
 from typing import Any, Sequence
 
 import jax
@@ -24,10 +26,15 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from gem3d_jax import config as config_lib
+from gem3d_jax.errors import DataError, MissingDataError
 
 
-class ConfigMismatchError(ValueError):
+class ConfigMismatchError(DataError):
     """A checkpoint was written under a config that differs in fields that matter."""
+
+
+class CheckpointError(DataError):
+    """A checkpoint that does not restore (truncated, corrupt, or of another model)."""
 
 
 def write_json_atomic(path: str, obj: Any) -> None:
@@ -69,11 +76,21 @@ def read_config_dict(workdir: str) -> dict | None:
 
 def check_config(workdir: str, cfg, ignore: Sequence[str] = ()) -> None:
     """Raise ConfigMismatchError if ``workdir`` holds a config that differs from ``cfg`` outside ``ignore``."""
+    import warnings
+
+    from gem3d_jax import rundir
+    from gem3d_jax.errors import ConfigWarning
+
     old = read_config_dict(workdir)
     if old is None:
         return
+    found, want = rundir.run_kind(old), getattr(cfg, "kind", None)
+    if found and want and found != want:
+        raise ConfigMismatchError(f"{workdir} is a {found} run directory, not a {want} one: use another --workdir")
     try:  # an older config.json lacks the fields added since: read it with their defaults before comparing
-        old = config_lib.to_dict(config_lib.from_dict(type(cfg), old))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConfigWarning)
+            old = config_lib.to_dict(config_lib.from_dict(type(cfg), old))
     except (TypeError, ValueError):
         pass  # not a config of this kind: the raw diff below names the fields that differ
     d = config_lib.diff(old, cfg, ignore=ignore)
@@ -108,12 +125,23 @@ class Checkpointer:
         """Restore into the structure/shapes/dtypes of ``target`` (arrays or ShapeDtypeStructs)."""
         step = self.latest_step() if step is None else step
         if step is None:
-            raise FileNotFoundError(f"no checkpoint under {self.workdir}/ckpt")
+            raise MissingDataError(f"no checkpoint under {self.workdir}/ckpt")
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
         try:
             return self._mgr.restore(int(step), args=ocp.args.StandardRestore(abstract))
-        except Exception as e:
-            raise ValueError(f"cannot restore checkpoint step {step} of {self.workdir}: {type(e).__name__}: {e}") from e
+        except Exception as e:  # noqa: BLE001  (orbax raises many types for a damaged step)
+            raise CheckpointError(f"cannot restore checkpoint step {step} of {self.workdir}: {type(e).__name__}: "
+                                  f"{str(e)[:300]}") from e
+
+    def set_aside(self, step: int) -> str:
+        """Moves checkpoint ``step`` (one that does not restore) to ``<workdir>/ckpt_unreadable/<step>_<time>`` so
+        that the run can write that step again; returns the new path. Nothing is deleted."""
+        src = os.path.join(self.workdir, "ckpt", str(int(step)))
+        dst = os.path.join(self.workdir, "ckpt_unreadable", f"{int(step)}_{time.strftime('%Y%m%d-%H%M%S')}")
+        os.makedirs(os.path.dirname(dst), exist_ok=True)
+        shutil.move(src, dst)
+        self._mgr.reload()
+        return dst
 
     def close(self) -> None:
         self._mgr.close()

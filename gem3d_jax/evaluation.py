@@ -9,6 +9,11 @@ terminates it). Success rates come with a 95% Wilson interval.
 Episode ``i`` of an evaluation with ``seed`` resets from the env key ``fold_in(key(seed), i)`` with variation
 ``i % num_variations`` (``episode_keys``, ``episode_variations``): the same rule as the demonstrations
 (``envs.collect``), so two sets of episodes share no initial layout when their seeds differ.
+
+Checks (gem3d_jax/inputs.py): ``run_episodes`` refuses bad arguments before anything is compiled (ConfigError
+naming the argument: counts >= 1, an image size of ``gem3d_jax.config.IMAGE_SIDE``, a shift level or a finite
+azimuth in [-180, 180] degrees, the elevation / distance ranges of ``envs.viewshift``), and stops with InputError
+naming the episode and the keyframe when a rendered frame or an action of the agent is not finite.
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import cameras, rollout, viewshift
+from gem3d_jax import config as config_lib
+from gem3d_jax.errors import ConfigError, InputError
 from gem3d_jax.geometry.camera import Rig
 
 
@@ -37,6 +44,7 @@ class EvalResult:
     actions: np.ndarray | None = None  # (N, K, 3) executed keyframe positions
     elevation_deg: float = 0.0  # elevation shift of every episode's camera (envs.viewshift)
     distance_m: float = 0.0  # distance shift of every episode's camera (envs.viewshift)
+    diverged: np.ndarray | None = None  # (N,) bool: the physics went non-finite (counted as a failure, then frozen)
 
     @property
     def rate(self) -> float:
@@ -74,6 +82,25 @@ def episode_rigs(shift: str | float, n: int, height: int, width: int, seed: int,
     return viewshift.shifted_rigs(az, height, width, elevation_deg=elevation_deg, distance_m=distance_m), az
 
 
+def check_arguments(*, num_episodes, height, width, max_keyframes, batch_size, seed, shift, elevation_deg=0.0,
+                    distance_m=0.0) -> None:
+    """ConfigError naming the first bad argument of :func:`run_episodes` (nothing is compiled or rendered)."""
+    for name, v, dom in (("num_episodes", num_episodes, config_lib.count()), ("max_keyframes", max_keyframes,
+                         config_lib.count(1, 100)), ("batch_size", batch_size, config_lib.count()),
+                         ("seed", seed, config_lib.SEED)):
+        msg = dom.check(v)
+        if msg:
+            raise ConfigError(name, v, msg)
+    config_lib.check_image_size(height, width)
+    if isinstance(shift, str):
+        if shift not in cameras.SHIFT_LEVELS:
+            raise ConfigError("shift", shift, f"must be one of {', '.join(map(repr, cameras.SHIFT_LEVELS))} or an "
+                                              "azimuth in degrees")
+    elif config_lib.number(-180.0, 180.0).check(shift):
+        raise ConfigError("shift", shift, "must be a finite azimuth in [-180, 180] degrees (or a shift level)")
+    viewshift.shifted_eye(viewshift.ViewShift(0.0, elevation_deg, distance_m))  # ConfigError naming the field
+
+
 def episode_keys(seed: int, ids) -> jax.Array:
     """(B,) env keys of episodes ``ids`` (B,) of an evaluation with ``seed``: ``fold_in(key(seed), i)``."""
     return jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(jnp.asarray(ids))
@@ -82,6 +109,12 @@ def episode_keys(seed: int, ids) -> jax.Array:
 def episode_variations(env, ids) -> jax.Array:
     """(B,) int32 variations of episodes ``ids``: ``i % num_variations`` (spread evenly)."""
     return jnp.asarray(np.asarray(ids) % env.num_variations, jnp.int32)
+
+
+def _finite_state(s) -> jax.Array:
+    """(B,) bool: every position and velocity of each scene is finite."""
+    q, v = s.data.qpos, s.data.qvel
+    return jnp.all(jnp.isfinite(q), -1) & jnp.all(jnp.isfinite(v), -1)
 
 
 def _select(done, old, new):
@@ -96,8 +129,8 @@ def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, sh
 
     ``shift`` as in ``episode_rigs`` (the camera's azimuth); ``elevation_deg`` / ``distance_m`` add an elevation /
     distance shift to every episode's camera (``envs.viewshift``)."""
-    if num_episodes <= 0:
-        raise ValueError(f"num_episodes must be positive, got {num_episodes}")
+    check_arguments(num_episodes=num_episodes, height=height, width=width, max_keyframes=max_keyframes,
+                    batch_size=batch_size, seed=seed, shift=shift, elevation_deg=elevation_deg, distance_m=distance_m)
     reset = rollout.compiled(env, "reset")
     execute = rollout.compiled(env, "execute")
     success = rollout.compiled(env, "success")
@@ -105,7 +138,7 @@ def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, sh
     proprio = rollout.compiled(env, "proprio")
     rigs_all, az_all = episode_rigs(shift, num_episodes, height, width, seed + 7, elevation_deg=elevation_deg,
                                     distance_m=distance_m)
-    succ_all, steps_all, var_all, frames_all, acts_all = [], [], [], [], []
+    succ_all, steps_all, var_all, frames_all, acts_all, div_all = [], [], [], [], [], []
     B = min(batch_size, num_episodes)
     for start in range(0, num_episodes, B):
         ids = np.arange(start, min(start + B, num_episodes))
@@ -119,29 +152,39 @@ def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, sh
             agent.begin(s)
         ids_np, mask_np = _lang(agent, [instruction_of(int(v)) for v in np.asarray(var)])
         done = jnp.zeros((B,), bool)
+        diverged = jnp.zeros((B,), bool)
         used = np.full(B, max_keyframes)
         frames, acts = [], []
         for k in range(max_keyframes):
             obs = render(s, rigs)
+            _check_step(ids, k, "rendered frame", obs.rgb[:n], obs.depth[:n])
             rgb = obs.rgb[:, 0]
             frames.append(np.asarray(jnp.clip(rgb * 255, 0, 255).astype(jnp.uint8))[: min(show, B)])
             o = {"rgb": rgb, "depth": obs.depth[:, 0], "K": rigs.K[:, 0], "cam2world": rigs.cam2world[:, 0],
                  "proprio": proprio(s, jnp.float32(k)), "lang_ids": ids_np, "lang_mask": mask_np}
             action = agent.act(o, keyframe_index=k)
+            _check_step(ids, k, "action of the agent", action.pos[:n], action.quat[:n])
             acts.append(np.asarray(action.pos))
             s_new, _ = execute(s, action)
-            ok = success(s_new)
-            s = _select(done, s, s_new)
-            newly = np.asarray(ok & ~done)
+            # An action can drive MJX's contact solver to a non-finite state (closed fingers pressed into the
+            # table, seen with barely trained policies). Such an episode ends there as a failure: its last finite
+            # state is kept and reported in ``diverged``, so the batch's other episodes go on unharmed.
+            finite = _finite_state(s_new)
+            ended = done | diverged
+            ok = success(s_new) & finite & ~ended
+            diverged = diverged | (~finite & ~ended)
+            s = _select(ended | ~finite, s, s_new)
+            newly = np.asarray(ok)
             used[newly] = k + 1
             done = done | ok
-            if bool(jnp.all(done)):
+            if bool(jnp.all(done | diverged)):
                 break
         if show:
             frames.append(np.asarray(jnp.clip(render(s, rigs).rgb[:, 0] * 255, 0, 255).astype(jnp.uint8))[: min(show, B)])
             frames_all.append(np.stack(frames, 1))
             show = max(0, show - B)
         succ_all.append(np.asarray(done)[:n])
+        div_all.append(np.asarray(diverged)[:n])
         steps_all.append(used[:n])
         var_all.append(np.asarray(var)[:n])
         a = np.stack(acts, 1)[:n]
@@ -152,8 +195,17 @@ def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, sh
         task=task, shift=str(shift), successes=np.concatenate(succ_all), steps=np.concatenate(steps_all),
         azimuths=np.asarray(az_all), variations=np.concatenate(var_all),
         frames=np.concatenate(frames_all) if frames_all else None, actions=np.concatenate(acts_all),
-        elevation_deg=float(elevation_deg), distance_m=float(distance_m),
+        elevation_deg=float(elevation_deg), distance_m=float(distance_m), diverged=np.concatenate(div_all),
     )
+
+
+def _check_step(ids, k: int, what: str, *arrays) -> None:
+    """InputError naming the first episode whose ``arrays`` (leading axis = the batch's episodes ``ids``) are not
+    finite at keyframe ``k``."""
+    for a in arrays:
+        bad = ~np.isfinite(np.asarray(a)).reshape(len(ids), -1).all(1)
+        if bad.any():
+            raise InputError(f"episode {int(ids[np.argmax(bad)])}, keyframe {k}: the {what} is not finite")
 
 
 def _lang(agent, sentences):

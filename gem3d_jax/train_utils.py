@@ -17,9 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-
-class NonFiniteLossError(FloatingPointError):
-    """A NaN or Inf loss: training stops, naming the step, the scene(s) and the last good checkpoint."""
+from gem3d_jax.errors import ConfigError, NonFiniteLossError  # noqa: F401  (defined with the other error types)
 
 
 def check_finite(metrics: dict, step: int, scenes: Sequence[Any], last_checkpoint: int | None, workdir: str) -> None:
@@ -78,7 +76,8 @@ def make_mesh(num_devices: int | None = None) -> Mesh:
     devs = jax.devices()
     n = len(devs) if num_devices in (None, 0, -1) else int(num_devices)
     if n < 1 or n > len(devs):
-        raise ValueError(f"--devices {num_devices}: {len(devs)} device(s) visible ({[str(d) for d in devs]})")
+        raise ConfigError("train.devices", num_devices, f"must be 0 (all) or 1 to {len(devs)}: {len(devs)} device(s) "
+                                                        f"visible ({[str(d) for d in devs]})")
     return Mesh(np.asarray(devs[:n]), ("data",))
 
 

@@ -44,21 +44,28 @@ class TrainState:
     opt_state: Any
 
 
-def restore_newest(ckptr: ckpt_lib.Checkpointer, template: Any, mesh) -> Any | None:
+def restore_newest(ckptr: ckpt_lib.Checkpointer, template: Any, mesh, *, set_aside: bool = False) -> Any | None:
     """The newest checkpoint of ``ckptr`` that restores into ``template`` (replicated on ``mesh``), or None if there
-    is none. A checkpoint that fails to restore is skipped with a RuntimeWarning naming it; if every one fails, the
-    newest one's error is raised."""
+    is none. Each newer checkpoint that fails to restore is skipped with a RuntimeWarning naming it (with
+    ``set_aside``, once an earlier one has restored, it is moved to ``<workdir>/ckpt_unreadable/`` so that the resumed
+    run can write its step again); if none restores, CheckpointError names them and nothing is moved."""
     steps = ckptr.all_steps()
-    first_error = None
+    failed: list[tuple[int, Exception]] = []
     for s in reversed(steps):
         try:
-            return parallel.restore_on_mesh(ckptr, template, mesh, s)
+            state = parallel.restore_on_mesh(ckptr, template, mesh, s)
         except Exception as e:  # noqa: BLE001  (orbax raises many types for a damaged step)
-            first_error = first_error or e
-            warnings.warn(f"checkpoint step {s} of {ckptr.workdir} does not restore ({type(e).__name__}: "
-                          f"{str(e)[:200]}); trying an earlier one", RuntimeWarning, stacklevel=2)
-    if first_error is not None:
-        raise first_error
+            failed.append((s, e))
+            continue
+        for bad, e in failed:
+            moved = f"; moved to {ckptr.set_aside(bad)}" if set_aside else ""
+            warnings.warn(f"checkpoint step {bad} of {ckptr.workdir} does not restore ({type(e).__name__}: "
+                          f"{str(e)[:200]}); resuming from step {s}{moved}", RuntimeWarning, stacklevel=2)
+        return state
+    if failed:
+        s, e = failed[0]
+        raise ckpt_lib.CheckpointError(f"no checkpoint of {ckptr.workdir} restores (steps {steps}); step {s}: "
+                                       f"{type(e).__name__}: {str(e)[:300]}") from e
     return None
 
 
@@ -80,7 +87,7 @@ def run(*, workdir: str, state: TrainState, mesh, total_steps: int, step_for: Ca
     save = {int(s) for s in save_steps} | {int(total_steps)}
     os.makedirs(workdir, exist_ok=True)
     ckptr = ckpt_lib.Checkpointer(workdir, keep_steps=sorted(save))
-    restored = restore_newest(ckptr, state, mesh)
+    restored = restore_newest(ckptr, state, mesh, set_aside=True)
     state = restored if restored is not None else parallel.put_replicated(state, mesh)
     start = int(state.step)
     summary = dict(first=None, last=None, steps=start, done=0, wall_s=0.0, workdir=workdir,
@@ -88,9 +95,10 @@ def run(*, workdir: str, state: TrainState, mesh, total_steps: int, step_for: Ca
     if start >= total_steps:
         ckptr.close()
         return summary | {"state": state}
-    log = train_utils.MetricsLog(os.path.join(workdir, "metrics.jsonl"), resume_step=start if restored else None)
+    log = train_utils.MetricsLog(os.path.join(workdir, "metrics.jsonl"),
+                                 resume_step=start if restored is not None else None)
     bar = progress_bar(total=total_steps, initial=start, desc=desc, unit="step", disable=not progress)
-    last_ckpt = ckptr.latest_step() if restored is not None else None
+    last_ckpt = start if restored is not None else None
     first = last = pending = None
     t0 = time.perf_counter()
     done = 0

@@ -79,3 +79,44 @@ def test_policy_evaluation_is_deterministic(tiny):
     b = evaluation.run_episodes(env, agent, **kw)
     assert np.array_equal(a.actions, b.actions) and np.array_equal(a.successes, b.successes)
     assert np.array_equal(a.azimuths, b.azimuths) and np.all(np.abs(a.azimuths) <= 30)
+
+
+def test_a_diverged_episode_ends_as_a_failure_and_spares_the_others(tiny, monkeypatch):
+    """An action that leaves MJX non-finite ends that episode (failure, reported in ``diverged``, its last finite
+    state kept); the other episodes of the batch run on and no NaN reaches the agent."""
+    import jax.numpy as jnp
+
+    from envs import rollout
+
+    env = envs.load(POLICY_TASK)
+    real = rollout.compiled
+    calls = {"n": 0}
+
+    def compiled(env_, name, **kw):
+        fn = real(env_, name, **kw)
+        if name != "execute":
+            return fn
+
+        def execute(s, a):
+            s2, info = fn(s, a)
+            calls["n"] += 1
+            if calls["n"] == 2:  # the second keyframe of episode 0 blows up
+                q = s2.data.qpos.at[0, 0].set(jnp.nan)
+                s2 = s2.replace(data=s2.data.replace(qpos=q))
+            return s2, info
+
+        return execute
+
+    monkeypatch.setattr(rollout, "compiled", compiled)
+    seen = []
+
+    class Spy(RandomAgent):
+        def act(self, obs, **kw):
+            seen.append(np.isfinite(np.asarray(obs["proprio"])).all())
+            return super().act(obs, **kw)
+
+    r = evaluation.run_episodes(env, Spy(workspace.bounds_array(), 32, seed=0), task=POLICY_TASK,
+                                instruction_of=env.instruction, num_episodes=B, height=32, width=32,
+                                max_keyframes=3, batch_size=B, seed=9)
+    assert r.diverged.tolist() == [True] + [False] * (B - 1)
+    assert not r.successes[0] and all(seen) and len(seen) == 3

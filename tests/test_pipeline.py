@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -74,11 +75,19 @@ def test_training_fit_reports_fractions(fit):
     assert r["prior_rot"] < 0.5, r
 
 
+def test_policy_learned_beyond_its_label_prior(fit):
+    """What CI's 300 steps do reach (measured 2026-12-17 with the learning study's options, results/policy_learning.md:
+    translation 41%, rotation 64% against a prior of 34%, gripper 80%, both 26%; before them 12-15% both and the
+    rotation and gripper heads at their prior): the heads read the scene, not only the label frequencies."""
+    r = fit
+    assert r["rot"] >= r["prior_rot"] + 0.15, r
+    assert r["grip"] >= 0.65 and r["trans"] >= 0.25, r
+
+
 @pytest.mark.xfail(strict=False, reason=(
-    "not met by the tiny CPU preset within CI's budget: after its 300 steps (batch 2) 12-15% of the 73 training "
-    "keyframes are within 1 voxel and +-1 rotation bin (measured 2026-12-16; 600 steps: 23%). A 3,000-step CPU run "
-    "of the same preset (results/policy_fit_tiny.md, ~19 min) reaches 81% at step 2,400 and 71% at 3,000: the labels "
-    "are learned, but ~8x more steps than CI can spend"))
+    "not met by the tiny CPU preset within CI's budget: after its 300 steps (batch 2) 26% of the 73 training "
+    "keyframes are within 1 voxel and +-1 rotation bin (measured 2026-12-17 with the options of "
+    "results/policy_learning.md; 12-15% before them); 600 steps give 49%"))
 def test_policy_learned_its_training_keyframes(fit):
     """Translation argmax within 1 voxel and all rotation bins within +-1 on >= 80% of training keyframes."""
     r = fit
@@ -122,10 +131,10 @@ def test_config_mismatch_is_refused(tiny, tmp_path):
         ptrain.train(run, progress=False)
 
 
-def test_fit_cli_names_bad_steps(tiny, tmp_path):
+def test_fit_cli_names_bad_steps(tiny, tmp_path, capsys):
     from experiments import fit as fit_cli
 
-    with pytest.raises(SystemExit, match=r"--steps \[7\]: .* has checkpoints at \[240, 300\]"):
-        fit_cli.main(["--checkpoint", tiny["policy"], "--steps", "7"])
-    with pytest.raises(SystemExit, match="no policy run there"):
-        fit_cli.main(["--checkpoint", str(tmp_path)])
+    assert fit_cli.main(["--checkpoint", tiny["policy"], "--steps", "7"]) == 2
+    assert re.search(r"--steps=\[7\]: must be saved steps: .* has checkpoints at \[240, 300\]", capsys.readouterr().err)
+    assert fit_cli.main(["--checkpoint", str(tmp_path)]) == 2
+    assert "not a run directory (no config.json)" in capsys.readouterr().err

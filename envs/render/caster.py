@@ -13,6 +13,7 @@ import numpy as np
 
 from envs.render import intersect, shade
 from envs.render.scene import LOOP_ORDER, TYPE_NAMES, CompiledScene, compile_scene
+from gem3d_jax.errors import InputError
 from gem3d_jax.geometry.camera import Rig, validate_resolution, validate_rig
 
 f32 = jnp.float32
@@ -145,22 +146,35 @@ class RayCaster:
                 f"{len(self.scene.lights)} lights)")
 
     def check_inputs(self, geom_xpos, geom_xmat, rig: Rig, height: int, width: int) -> None:
-        """Raises ValueError on bad shapes, resolution or (when its arrays are concrete) a bad rig."""
-        validate_resolution(height, width)
+        """Raises InputError (a ValueError) on bad shapes or resolution, and, when the arrays are concrete, on a bad
+        rig (naming the camera) or a non-finite geom pose (naming the geom). Traced values get the shape checks only:
+        a NaN pose inside jit renders that geom as a miss or garbage, never an exception."""
+        try:
+            validate_resolution(height, width)
+        except ValueError as e:
+            raise InputError(str(e)) from None
         G = self.scene.ngeom_all
         if tuple(geom_xpos.shape) != (G, 3):
-            raise ValueError(f"geom_xpos must have shape ({G}, 3) for this model, got {tuple(geom_xpos.shape)}")
+            raise InputError(f"geom_xpos must have shape ({G}, 3) for this model, got {tuple(geom_xpos.shape)}")
         if tuple(geom_xmat.shape) not in ((G, 9), (G, 3, 3)):
-            raise ValueError(f"geom_xmat must have shape ({G}, 9) or ({G}, 3, 3), got {tuple(geom_xmat.shape)}")
+            raise InputError(f"geom_xmat must have shape ({G}, 9) or ({G}, 3, 3), got {tuple(geom_xmat.shape)}")
         K, c2w = rig.K, rig.cam2world
         if K.ndim != 3 or tuple(K.shape[1:]) != (3, 3) or c2w.ndim != 3 or tuple(c2w.shape[1:]) != (4, 4):
-            raise ValueError(f"rig must have K (V,3,3) and cam2world (V,4,4), got {tuple(K.shape)}, {tuple(c2w.shape)}")
+            raise InputError(f"rig must have K (V,3,3) and cam2world (V,4,4), got {tuple(K.shape)}, {tuple(c2w.shape)}")
+        if not (_is_tracer(geom_xpos) or _is_tracer(geom_xmat)):
+            for name, a in (("geom_xpos", geom_xpos), ("geom_xmat", geom_xmat)):
+                bad = ~np.isfinite(np.asarray(a, np.float64).reshape(G, -1)).all(1)
+                if bad.any():
+                    raise InputError(f"{name} of geom {int(np.argmax(bad))} (MuJoCo geom id) is not finite")
         if not (_is_tracer(K) or _is_tracer(c2w)):
             Kn = np.asarray(K, np.float64)
-            validate_rig(Kn, np.asarray(c2w, np.float64))
+            try:
+                validate_rig(Kn, np.asarray(c2w, np.float64))
+            except ValueError as e:
+                raise InputError(str(e)) from None
             for v in range(Kn.shape[0]):
                 if np.abs(Kn[v, 2] - np.array([0.0, 0.0, 1.0])).max() > 1e-6 or abs(Kn[v, 1, 0]) > 1e-9:
-                    raise ValueError(
+                    raise InputError(
                         f"camera {v}: K must be upper triangular with last row (0, 0, 1), got {Kn[v].tolist()}"
                     )
 
@@ -189,13 +203,13 @@ class RayCaster:
         self.check_inputs(geom_xpos, geom_xmat, rig, height, width)
         sc = self.scene
         if (light_xpos is None) != (light_xdir is None):
-            raise ValueError("pass both light_xpos and light_xdir, or neither")
+            raise InputError("pass both light_xpos and light_xdir, or neither")
         if light_xpos is None:
             light_xpos, light_xdir = sc.default_light_xpos, sc.default_light_xdir
         for nm, a in (("light_xpos", light_xpos), ("light_xdir", light_xdir)):
             if tuple(a.shape) != (sc.model_nlight, 3):
-                raise ValueError(f"{nm} must have shape ({sc.model_nlight}, 3), got {tuple(a.shape)}")
+                raise InputError(f"{nm} must have shape ({sc.model_nlight}, 3), got {tuple(a.shape)}")
         if geom_rgba is not None and tuple(geom_rgba.shape) != (sc.ngeom_all, 4):
-            raise ValueError(f"geom_rgba must have shape ({sc.ngeom_all}, 4), got {tuple(geom_rgba.shape)}")
+            raise InputError(f"geom_rgba must have shape ({sc.ngeom_all}, 4), got {tuple(geom_rgba.shape)}")
         return self._jit(geom_xpos, geom_xmat, rig.K, rig.cam2world, light_xpos, light_xdir, geom_rgba,
                          height=height, width=width)

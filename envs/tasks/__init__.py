@@ -43,7 +43,10 @@ _INSTANCES: dict = {}
 def task_class(name: str):
     """The class of task ``name``; KeyError listing every loadable name for an unknown one."""
     if name not in _CLASSES:
-        raise KeyError(f"unknown task {name!r}; tasks: {', '.join(ALL_TASKS)} (and the smoke task 'pick_block')")
+        from gem3d_jax.errors import UnknownNameError  # a KeyError and a ConfigError: the CLIs print it as one line
+
+        raise UnknownNameError("task", name, f"is not a task; tasks: {', '.join(ALL_TASKS)} (and the smoke task "
+                                             "'pick_block')")
     mod, cls = _CLASSES[name]
     return getattr(importlib.import_module(mod), cls)
 

@@ -3,7 +3,8 @@
 Every agent is called as ``agent.act(obs) -> KeyframeAction`` (batched over scenes), where ``obs`` is a dict with
 rgb (B,H,W,3) in [0,1], depth (B,H,W) metres, K (B,3,3), cam2world (B,4,4), proprio (B,4) and
 lang_ids / lang_mask (B,L) (``agent.encode_instructions``). Evaluation (gem3d_jax/evaluation.py) is written
-against this interface only.
+against this interface only. ``Agent.act`` / ``Agent.logits`` check a concrete observation first (:func:`check_obs`;
+InputError naming the key and the frame); a traced one (inside a caller's jit) is not checked.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from envs.world import KeyframeAction
 from gem3d_jax import checkpoint as ckpt_lib
 from gem3d_jax import config as config_lib
 from gem3d_jax import geometry as geo
-from gem3d_jax import state_io
+from gem3d_jax import inputs, rundir, state_io
+from gem3d_jax.errors import InputError, MissingDataError
 from gem3d_jax.policy import agent_core
 from gem3d_jax.policy import labels as lab
 from gem3d_jax.policy import train_step as ts_lib
@@ -61,13 +63,14 @@ class Agent:
 
     @classmethod
     def load(cls, workdir: str, step: int | None = None) -> "Agent":
-        from gem3d_jax.policy.config import PolicyRun
         from gem3d_jax.policy import train as train_lib
 
-        d = ckpt_lib.read_config_dict(workdir)
-        if d is None:
-            raise FileNotFoundError(f"{workdir} holds no config.json: not a policy run directory")
-        run = config_lib.from_dict(PolicyRun, d)
+        run = rundir.read_run(workdir, "policy")  # DataError for a directory of another kind
+        for name in ("tokenizer.json",) + (("teacher.json",) if run.policy.distill == "pretrain_finetune" else ()):
+            if not os.path.exists(os.path.join(workdir, name)):
+                raise MissingDataError(f"{workdir}: policy run without {name} (it was not written by training)")
+        if not os.path.isdir(os.path.join(workdir, "ckpt")):
+            raise MissingDataError(f"{workdir}: no checkpoint (no ckpt/ folder): its training has not saved yet")
         with open(os.path.join(workdir, "tokenizer.json")) as f:
             tok = Tokenizer.from_dict(json.load(f))
         extractor = None
@@ -84,10 +87,10 @@ class Agent:
         with ckpt_lib.Checkpointer(workdir) as ck:
             steps = ck.all_steps()
             if not steps:
-                raise FileNotFoundError(f"no checkpoint under {workdir}/ckpt")
+                raise MissingDataError(f"no checkpoint under {workdir}/ckpt")
             s = steps[-1] if step is None else step
             if s not in steps:
-                raise ValueError(f"{workdir} has checkpoints at steps {steps}, not {s}")
+                raise MissingDataError(f"{workdir} has checkpoints at steps {steps}, not {s}")
             state = state_io.restore_tree(ck, state, s)
         return cls(run, graphdef, state.params, state.rest, tok, s)
 
@@ -100,12 +103,52 @@ class Agent:
         return self.tokenizer.encode_batch(list(sentences))
 
     def act(self, obs: dict, **_) -> KeyframeAction:
+        check_obs(obs, self.cfg)
         return self._act(self._state, obs)
 
     def logits(self, obs: dict) -> dict:
         """The discrete heads' logits for a batch of observations (as ``act``): trans (B, D, D, D), rot (B, 3, R),
         grip (B, 2), coll (B, 2)."""
+        check_obs(obs, self.cfg)
         return self._logits(self._state, obs)
+
+
+OBS_SHAPES = {"rgb": ("B", "H", "W", 3), "depth": ("B", "H", "W"), "K": ("B", 3, 3), "cam2world": ("B", 4, 4),
+              "proprio": ("B", "P"), "lang_ids": ("B", "L"), "lang_mask": ("B", "L")}
+
+
+def check_obs(obs: dict, cfg) -> None:
+    """InputError naming the key (and the frame) of a bad observation: a missing key, a shape outside
+    ``OBS_SHAPES`` (P = cfg.proprio_dim), non-finite values, rgb outside [0, 1], negative depth, integer lang_ids,
+    or a frame whose rig is not a valid pinhole camera. Only shapes are checked when a value is traced."""
+    missing = [k for k in OBS_SHAPES if k not in obs]
+    if missing:
+        raise InputError(f"observation is missing {missing} (an observation has {sorted(OBS_SHAPES)})")
+    sizes: dict = {"P": cfg.proprio_dim}
+    for k, shape in OBS_SHAPES.items():
+        got = tuple(np.shape(obs[k]))
+        ok = len(got) == len(shape)
+        for sym, n in zip(shape, got):
+            ok = ok and (n == sym if isinstance(sym, int) else sizes.setdefault(sym, n) == n)
+        if not ok:
+            raise InputError(f"observation[{k!r}] must have shape {shape} (B frames), got {got} "
+                             f"(other keys give {sizes})")
+    if not inputs.is_concrete(*obs.values()):
+        return
+    inputs.check_unit_interval("observation['rgb']", obs["rgb"])
+    depth = inputs.check_finite("observation['depth']", obs["depth"])
+    if (depth < 0).any():
+        i = inputs.first_bad(depth < 0)
+        raise InputError(f"observation['depth'] must be >= 0 metres (0 = no hit); frame {i[0]} is {depth[tuple(i)]}")
+    inputs.check_finite("observation['proprio']", obs["proprio"])
+    if not np.issubdtype(np.asarray(obs["lang_ids"]).dtype, np.integer):
+        raise InputError(f"observation['lang_ids'] must be integer token ids, got {np.asarray(obs['lang_ids']).dtype}")
+    K, c2w = np.asarray(obs["K"], np.float64), np.asarray(obs["cam2world"], np.float64)
+    for b in range(K.shape[0]):
+        try:
+            geo.validate_rig(K[b:b + 1], c2w[b:b + 1])
+        except ValueError as e:
+            raise InputError(f"observation frame {b}: bad camera (K / cam2world): {e}") from None
 
 
 class OracleAgent:

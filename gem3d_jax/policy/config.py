@@ -13,11 +13,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from envs import workspace
-from gem3d_jax.config import CollectConfig
+from envs.tasks import LOADABLE as _TASKS
+from gem3d_jax.config import (BOUNDS, FLAG, LR, SEED, Checked, CollectConfig, Domain, check_domains, count, number,
+                              one_of, seq, text)
+from gem3d_jax.errors import ConfigError, ConfigWarning
 from gem3d_jax.geometry.bounds import bounds_array
 
 __all__ = ["PolicyConfig", "PolicyDataConfig", "PolicyTrainConfig", "EvalConfig", "PolicyRun", "DISTILL_MODES",
-           "TEACHER_MODES", "FEATURE_NORMS", "DTYPES", "num_rot_bins"]
+           "TEACHER_MODES", "FEATURE_NORMS", "DTYPES", "SHIFT_NAMES", "num_rot_bins", "validate"]
 
 # 'multi_step' (GEM3D), 'single_step' (the x_t term only), 'none' (PerAct), 'pretrain_finetune' (the pretrained
 # extractor as the encoder, fine-tuned): see policy/distill.py
@@ -28,11 +31,17 @@ DTYPES = ("float32", "bfloat16")
 
 
 def num_rot_bins(rot_res_deg: int) -> int:
-    """360 / rot_res_deg; ValueError unless it divides 360 exactly."""
+    """360 / rot_res_deg; ConfigError (a ValueError) unless it divides 360 exactly."""
     if isinstance(rot_res_deg, bool) or not isinstance(rot_res_deg, (int, np.integer)) or rot_res_deg <= 0 \
             or 360 % rot_res_deg:
-        raise ValueError(f"rot_res_deg must be a positive int dividing 360, got {rot_res_deg!r}")
+        raise ConfigError("rot_res_deg", rot_res_deg, "must be a positive int dividing 360")
     return 360 // int(rot_res_deg)
+
+
+ROT_RES = Domain(lambda v: num_rot_bins(v) > 0, "a positive int dividing 360 (degrees per rotation bin)")
+SHIFT_NAMES = ("none", "moderate", "large")  # envs.cameras.SHIFT_LEVELS (which imports jax; a test keeps them equal)
+FRACTION = number(0.0, 1.0, hi_open=True)
+WEIGHT = number(0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,12 +78,15 @@ class PolicyConfig:
     action_head: str = "discrete"    # 'discrete' (PerAct CE heads) | 'l2' (paper's formula)
     final_dim: int = 64              # PerAct final_dim 64
     head_hidden: int = 256           # PerAct dense0 width 256
-    upsample: str = "peract"         # 'peract' (conv k p, trilinear x p, conv k p) | 'transpose' (one ConvTranspose)
+    upsample: str = "peract"         # 'peract' (conv k p, trilinear x p, conv k p) | 'transpose' (one ConvTranspose) |
+                                     # 'conv_transpose' (conv k 3 on the token grid, then the ConvTranspose)
     rot_res_deg: int = 5             # PerAct/paper: 5 degrees -> 72 bins per axis
     spatial_softmax_temp: float = 0.01  # PerAct SpatialSoftmax3D temperature
     head_norm: str = "none"          # the action MLP's input features: 'none' (PerAct) | 'layer' | 'running' (heads.py)
     token_norm: bool = False         # LayerNorm on the fresh encoder's patch tokens (PerAct: none)
     pos_init_std: float = 1.0        # std of the learned positional encoding at init (PerAct: 1)
+    pos_encoding: str = "learned"    # 'learned' (PerAct) | 'fourier' (+ fixed 3D Fourier features of the token centres)
+    decoder_residual: bool = False   # Perceiver IO's decoder query residual: x_{t+1} = tokens + cross-attn (PerAct: off)
     local_head: bool = False         # the MLP also reads x_t, x_{t+1} and u at the translation target (PerAct: pooled only)
     trans_weight: float = 1.0        # PerAct loss weights: all 1
     rot_weight: float = 1.0
@@ -105,6 +117,24 @@ class PolicyConfig:
     aug_tries: int = 10              # PerAct: 10 retries, else the unperturbed sample
     # --- numerics
     dtype: str = "float32"           # matmul/conv dtype: 'float32' | 'bfloat16' (params, softmax, losses: float32)
+
+    # The domain of every field (gem3d_jax.config): angles in degrees within [0, 180], widths and counts >= 1.
+    _domains = dict(
+        D=count(4, 160), patch=count(1, 16), bounds=BOUNDS, in_channels=one_of(10), voxel_dim=count(),
+        proprio_dim=one_of(4), vocab_size=count(), max_lang_len=count(1, 256),
+        lang_encoder=one_of("learned", "precomputed"), num_latents=count(), latent_dim=count(), depth=count(0),
+        latent_heads=count(), latent_dim_head=count(), cross_heads=count(), cross_dim_head=count(), ffn_mult=count(),
+        input_dropout=FRACTION, attn_dropout=FRACTION, action_head=one_of("discrete", "l2"), final_dim=count(),
+        head_hidden=count(), upsample=one_of("peract", "transpose", "conv_transpose"), rot_res_deg=ROT_RES,
+        spatial_softmax_temp=number(0.0, lo_open=True), head_norm=one_of(*FEATURE_NORMS), token_norm=FLAG,
+        pos_init_std=number(0.0), pos_encoding=one_of("learned", "fourier"), decoder_residual=FLAG, local_head=FLAG,
+        trans_weight=WEIGHT, rot_weight=WEIGHT, grip_weight=WEIGHT, coll_weight=WEIGHT,
+        distill=one_of(*DISTILL_MODES), teacher_dim=count(), lambda_schedule=seq(WEIGHT), total_steps=count(), lr=LR,
+        weight_decay=number(0.0, 1.0), b1=FRACTION, b2=FRACTION, eps=number(0.0, 1.0, lo_open=True),
+        grad_clip_norm=WEIGHT, lr_schedule=one_of("constant", "cosine"), warmup_frac=FRACTION,
+        trans_label_sigma=WEIGHT, rot_label_sigma=WEIGHT, augment=FLAG, aug_trans_frac=number(0.0, 0.5),
+        aug_max_yaw_deg=number(0.0, 180.0), aug_yaw_step_deg=number(0.0, 180.0, lo_open=True), aug_tries=count(),
+        dtype=one_of(*DTYPES))
 
     def __post_init__(self):
         self.validate()
@@ -147,52 +177,20 @@ class PolicyConfig:
 
     # ----------------------------------------------------------------- checks
     def validate(self) -> None:
-        """Raises ValueError naming the first bad field."""
-        ints = ["D", "patch", "in_channels", "voxel_dim", "proprio_dim", "vocab_size", "max_lang_len", "num_latents",
-                "latent_dim", "latent_heads", "latent_dim_head", "cross_heads", "cross_dim_head", "ffn_mult",
-                "final_dim", "head_hidden", "rot_res_deg", "teacher_dim", "total_steps", "aug_tries"]
-        for name in ints:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
-                raise ValueError(f"PolicyConfig.{name} must be a positive int, got {v!r}")
-        if isinstance(self.depth, bool) or not isinstance(self.depth, int) or self.depth < 0:
-            raise ValueError(f"PolicyConfig.depth must be an int >= 0, got {self.depth!r}")
+        """Raises ConfigError (a ValueError) naming the first field outside its domain (``_domains``) or breaking a
+        rule between fields."""
+        check_domains(self)
         if self.D % self.patch:
-            raise ValueError(f"PolicyConfig.D={self.D} must be divisible by patch={self.patch}")
-        if len(self.bounds) != 6:
-            raise ValueError(f"PolicyConfig.bounds must have 6 numbers (x0,y0,z0,x1,y1,z1), got {self.bounds!r}")
-        b = self.bounds_array
-        if not np.all(np.isfinite(b)) or np.any(b[1] <= b[0]):
-            raise ValueError(f"PolicyConfig.bounds must be finite with max > min on each axis, got {self.bounds!r}")
-        num_rot_bins(self.rot_res_deg)
-        choices = dict(lang_encoder=("learned", "precomputed"), action_head=("discrete", "l2"),
-                       upsample=("peract", "transpose"), distill=DISTILL_MODES, dtype=DTYPES,
-                       head_norm=FEATURE_NORMS)
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"PolicyConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("input_dropout", "attn_dropout"):
-            v = getattr(self, name)
-            if not 0.0 <= v < 1.0:
-                raise ValueError(f"PolicyConfig.{name} must be in [0, 1), got {v!r}")
-        if not self.lambda_schedule or any(x < 0 for x in self.lambda_schedule):
-            raise ValueError(f"PolicyConfig.lambda_schedule must be a non-empty list of weights >= 0, "
-                             f"got {self.lambda_schedule!r}")
-        if not 0.0 <= self.aug_trans_frac <= 0.5:
-            raise ValueError(f"PolicyConfig.aug_trans_frac must be in [0, 0.5], got {self.aug_trans_frac!r}")
-        if self.aug_yaw_step_deg <= 0 or self.aug_max_yaw_deg < 0:
-            raise ValueError(f"PolicyConfig.aug_max_yaw_deg / aug_yaw_step_deg must be >= 0 / > 0, got "
-                             f"{self.aug_max_yaw_deg!r} / {self.aug_yaw_step_deg!r}")
-        if self.lr_schedule not in ("constant", "cosine"):
-            raise ValueError(f"PolicyConfig.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
-        if not 0.0 <= self.warmup_frac < 1.0:
-            raise ValueError(f"PolicyConfig.warmup_frac must be in [0, 1), got {self.warmup_frac!r}")
-        if self.trans_label_sigma < 0 or self.rot_label_sigma < 0:
-            raise ValueError(f"PolicyConfig.trans_label_sigma / rot_label_sigma must be >= 0, got "
-                             f"{self.trans_label_sigma!r} / {self.rot_label_sigma!r}")
-        if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip_norm < 0:
-            raise ValueError(f"PolicyConfig lr > 0, weight_decay >= 0, grad_clip_norm >= 0 required, got "
-                             f"{self.lr!r}, {self.weight_decay!r}, {self.grad_clip_norm!r}")
+            raise ConfigError("PolicyConfig.D", self.D, f"must be divisible by patch={self.patch}")
+        if self.augment and 0 < self.aug_max_yaw_deg < self.aug_yaw_step_deg:
+            raise ConfigError("PolicyConfig.aug_yaw_step_deg", self.aug_yaw_step_deg,
+                              f"must be <= aug_max_yaw_deg={self.aug_max_yaw_deg} (else no yaw is ever drawn)")
+        if self.trans_label_sigma > self.D:
+            raise ConfigError("PolicyConfig.trans_label_sigma", self.trans_label_sigma,
+                              f"must be <= D={self.D} voxels (a wider target is flat)")
+        if self.rot_label_sigma > self.rot_bins:
+            raise ConfigError("PolicyConfig.rot_label_sigma", self.rot_label_sigma,
+                              f"must be <= the {self.rot_bins} rotation bins (a wider target is flat)")
 
     def replace(self, **kw) -> "PolicyConfig":
         unknown = set(kw) - {f.name for f in dataclasses.fields(self)}
@@ -202,7 +200,7 @@ class PolicyConfig:
 
 
 @dataclass(frozen=True)
-class PolicyDataConfig:
+class PolicyDataConfig(Checked):
     root: str = "data/policy"  # episodes root: root/<task>/episode_*.npz (front or surround8 rig)
     tasks: tuple[str, ...] = ("meat_on_grill",)
     max_episodes: int = 20  # per task (paper: 20 demos)
@@ -210,9 +208,12 @@ class PolicyDataConfig:
     augmentation_every: int = 10
     episode_length: int = 25  # for the proprio time feature (PerAct / GEM3D evaluation: 25)
 
+    _domains = dict(root=text(nonempty=True), tasks=seq(one_of(*_TASKS)), max_episodes=count(),
+                    demo_augmentation=FLAG, augmentation_every=count(), episode_length=count(2))
+
 
 @dataclass(frozen=True)
-class EvalConfig:
+class EvalConfig(Checked):
     """Closed-loop evaluation a policy run ends with (``python -m experiments.policy``)."""
 
     episodes: int = 10  # per task per shift level (paper: 100)
@@ -221,9 +222,12 @@ class EvalConfig:
     seed: int = 1000  # evaluation episodes' env keys (disjoint from collection seeds)
     batch_size: int = 16
 
+    _domains = dict(episodes=count(0), max_keyframes=count(1, 100), shifts=seq(one_of(*SHIFT_NAMES)), seed=SEED,
+                    batch_size=count())  # episodes 0 = no evaluation at the end of training
+
 
 @dataclass(frozen=True)
-class PolicyTrainConfig:
+class PolicyTrainConfig(Checked):
     steps: int = 3000
     batch_size: int = 1  # per device (paper: 1); the global batch is batch_size x devices
     devices: int = 0  # data-parallel devices; 0 = all visible
@@ -232,9 +236,12 @@ class PolicyTrainConfig:
     log_every: int = 10
     save_fractions: tuple[float, ...] = (0.8, 1.0)  # paper: evaluate the 80% and the final checkpoints
 
+    _domains = dict(steps=count(), batch_size=count(), devices=count(0), fast_compile=FLAG, seed=SEED,
+                    log_every=count(), save_fractions=seq(number(0.0, 1.0, lo_open=True)))
+
 
 @dataclass(frozen=True)
-class PolicyRun:
+class PolicyRun(Checked):
     """A policy run: ``python -m experiments.policy --task meat_on_grill`` (its ``config.json``)."""
 
     preset: str = "tiny"
@@ -245,3 +252,45 @@ class PolicyRun:
     collect: CollectConfig = field(default_factory=CollectConfig)
     train: PolicyTrainConfig = field(default_factory=PolicyTrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    kind: str = "policy"  # what config.json records: the kind of run (a pretraining run says 'pretrain')
+
+    _domains = dict(preset=text(nonempty=True), workdir=text(nonempty=True), teacher=text(), kind=one_of("policy"))
+    _cli_root = True  # errors name fields as the command line does ('train.steps')
+
+    def _rules(self) -> None:
+        validate(self)
+
+
+def validate(run: PolicyRun, teacher=None) -> None:
+    """The cross-field rules of a policy run (ConfigError naming the dotted field; ConfigWarning for settings that run
+    but not as meant). Runs whenever a ``PolicyRun`` is built or loaded; with ``teacher`` (the teacher's
+    ``PretrainRun``, read from ``run.teacher``) also the teacher's rules.
+
+    * warning: ``policy.total_steps`` != ``train.steps``: the distillation weights (and a cosine lr) follow
+      total_steps, not the steps trained;
+    * with a teacher: its extractor's D, bounds and feature width equal the policy's D, bounds and teacher_dim, and
+      the policy's images hold at least its ``fps_sample_num`` pixels.
+    """
+    import warnings
+
+    if run.policy.total_steps != run.train.steps:
+        warnings.warn(f"policy.total_steps={run.policy.total_steps} != train.steps={run.train.steps}: the "
+                      f"distillation weights (and a cosine lr) are scheduled over {run.policy.total_steps} steps",
+                      ConfigWarning, stacklevel=2)
+    if teacher is None:
+        return
+    ext = teacher.model.extractor if teacher.method == "gem3d" else teacher.baseline.extractor
+    where = f" (teacher {run.teacher})"
+    if ext.D != run.policy.D:
+        raise ConfigError("policy.D", run.policy.D, f"must equal the teacher's D={ext.D}{where}")
+    if not np.allclose(np.asarray(ext.bounds, np.float64), np.asarray(run.policy.bounds, np.float64), atol=1e-6):
+        raise ConfigError("policy.bounds", list(run.policy.bounds), f"must equal the teacher's bounds "
+                                                                     f"{list(ext.bounds)}{where}")
+    if ext.feat_dim != run.policy.teacher_dim:
+        raise ConfigError("policy.teacher_dim", run.policy.teacher_dim,
+                          f"must equal the teacher's feature width feat_dim={ext.feat_dim}{where}")
+    pixels = run.collect.height * run.collect.width
+    if pixels < ext.fps_sample_num:
+        raise ConfigError("collect.height", run.collect.height,
+                          f"x collect.width={run.collect.width} = {pixels} pixels must be >= the teacher's "
+                          f"fps_sample_num={ext.fps_sample_num}{where}")

@@ -106,6 +106,17 @@ class ExtractorEncoder(nnx.Module):
         return d0, grid
 
 
+FOURIER_FREQS = 4
+
+
+def token_fourier_features(grid: int, num_freqs: int = FOURIER_FREQS) -> jax.Array:
+    """(G^3, 3 * 2 * num_freqs) sin / cos of pi 2^k u for the token centres u in [-1, 1]^3 (C-order over x, y, z)."""
+    c = (jnp.arange(grid, dtype=jnp.float32) + 0.5) / grid * 2.0 - 1.0
+    u = jnp.stack(jnp.meshgrid(c, c, c, indexing="ij"), -1).reshape(-1, 3)  # (T, 3)
+    ang = u[:, :, None] * (jnp.pi * 2.0 ** jnp.arange(num_freqs, dtype=jnp.float32))  # (T, 3, F)
+    return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], -1).reshape(u.shape[0], -1)
+
+
 class ObservationEncoder(nnx.Module):
     """Builds the Perceiver's input sequence.
 
@@ -115,7 +126,8 @@ class ObservationEncoder(nnx.Module):
     """
 
     def __init__(self, volume_encoder: nnx.Module, language: nnx.Module, *, grid: int, voxel_dim: int,
-                 proprio_dim: int, lang_len: int, pos_init_std: float = 1.0, dtype=jnp.float32, rngs: nnx.Rngs):
+                 proprio_dim: int, lang_len: int, pos_init_std: float = 1.0, pos_encoding: str = "learned",
+                 dtype=jnp.float32, rngs: nnx.Rngs):
         self.volume = volume_encoder
         self.language = language
         self.grid, self.lang_len = int(grid), int(lang_len)
@@ -123,6 +135,11 @@ class ObservationEncoder(nnx.Module):
         self.proprio = nnx.Linear(proprio_dim, voxel_dim, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         # PerAct: learnable positional encoding over the whole sequence, ~N(0, 1) (pos_init_std = 1).
         self.pos = nnx.Param(pos_init_std * jax.random.normal(rngs.params(), (self.lang_len + self.grid ** 3, token_dim)))
+        # pos_encoding 'fourier' (ours): the grid tokens also get a learned linear map of fixed Fourier features of
+        # their centres (NeRF-style, FOURIER_FREQS octaves per axis), so that attention can select a region or a
+        # relative offset ("above that object") from the first step instead of learning every token's position alone
+        self.fourier = (nnx.Linear(3 * 2 * FOURIER_FREQS, token_dim, use_bias=False, kernel_init=fan_in_uniform,
+                                   rngs=rngs) if pos_encoding == "fourier" else None)
 
     def __call__(self, rgb, points, valid, proprio, lang_ids, lang_mask) -> dict:
         d0, grid = self.volume(rgb, points, valid)
@@ -131,6 +148,10 @@ class ObservationEncoder(nnx.Module):
         p = lrelu(self.proprio(proprio.astype(jnp.float32)))  # (B, C_v)
         x_t = jnp.concatenate([g, jnp.broadcast_to(p[:, None, :].astype(g.dtype), g.shape)], axis=-1)
         lang, lmask = self.language(lang_ids, lang_mask)
-        seq = jnp.concatenate([lang.astype(x_t.dtype), x_t], axis=1) + self.pos[...].astype(x_t.dtype)
+        pos = self.pos[...]
+        if self.fourier is not None:
+            f = self.fourier(token_fourier_features(self.grid))  # (T, C)
+            pos = pos + jnp.concatenate([jnp.zeros((self.lang_len, f.shape[-1]), f.dtype), f], axis=0)
+        seq = jnp.concatenate([lang.astype(x_t.dtype), x_t], axis=1) + pos.astype(x_t.dtype)
         seq_mask = jnp.concatenate([lmask.astype(bool), jnp.ones(g.shape[:2], bool)], axis=1)
         return dict(d0=d0, x_t=x_t, seq=seq, seq_mask=seq_mask)

@@ -65,14 +65,18 @@ class TranslationHead(nnx.Module):
 
     def __init__(self, token_dim: int, voxel_dim: int, final_dim: int, patch: int, upsample: str = "peract", *,
                  dtype=jnp.float32, rngs: nnx.Rngs):
-        if upsample not in ("peract", "transpose"):
-            raise ValueError(f"upsample must be 'peract' or 'transpose', got {upsample!r}")
+        if upsample not in ("peract", "transpose", "conv_transpose"):
+            raise ValueError(f"upsample must be 'peract', 'transpose' or 'conv_transpose', got {upsample!r}")
         self.patch, self.upsample = int(patch), upsample
         k = (patch,) * 3
         if upsample == "peract":
             self.up_a = nnx.Conv(token_dim, final_dim, k, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
             self.up_b = nnx.Conv(final_dim, final_dim, k, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         else:
+            # 'conv_transpose' (ours): PerAct's first up-conv stays, on the token grid (k = 3: each token sees its 26
+            # neighbours, i.e. +-p voxels of context, at G^3 cost), the rest is the transposed conv
+            self.up_c = (Conv3D(token_dim, token_dim, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+                         if upsample == "conv_transpose" else None)
             # ConvTranspose k = s = p as matmul + depth-to-space (same function; fast on XLA:CPU too)
             self.up_t = PatchConvTranspose3D(token_dim, final_dim, patch, dtype=dtype, kernel_init=fan_in_uniform,
                                              rngs=rngs)
@@ -88,7 +92,8 @@ class TranslationHead(nnx.Module):
             h = jax.image.resize(h, (b, D, D, D, h.shape[-1]), method="trilinear")
             h = lrelu(self.up_b(h))
         else:
-            h = lrelu(self.up_t(x_grid))
+            h = x_grid if self.up_c is None else lrelu(self.up_c(x_grid))
+            h = lrelu(self.up_t(h))
         u = lrelu(self.final(jnp.concatenate([d0.astype(h.dtype), h], axis=-1)))
         logits = self.trans(u)[..., 0].astype(jnp.float32)
         return logits, u

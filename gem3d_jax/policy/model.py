@@ -82,11 +82,12 @@ class PolicyModel(nnx.Module):
         else:
             language = LearnedLanguageEncoder(cfg.vocab_size, cfg.max_lang_len, C, rngs=rngs)
         self.encoder = ObservationEncoder(volume, language, grid=cfg.grid, voxel_dim=Cv, proprio_dim=cfg.proprio_dim,
-                                          lang_len=cfg.max_lang_len, pos_init_std=cfg.pos_init_std, dtype=dt,
-                                          rngs=rngs)
+                                          lang_len=cfg.max_lang_len, pos_init_std=cfg.pos_init_std,
+                                          pos_encoding=cfg.pos_encoding, dtype=dt, rngs=rngs)
         self.perceiver = PerceiverIO(C, cfg.num_latents, cfg.latent_dim, cfg.depth, cfg.latent_heads,
                                      cfg.latent_dim_head, cfg.cross_heads, cfg.cross_dim_head, cfg.ffn_mult,
-                                     cfg.input_dropout, cfg.attn_dropout, dtype=dt, rngs=rngs)
+                                     cfg.input_dropout, cfg.attn_dropout, decoder_residual=cfg.decoder_residual,
+                                     dtype=dt, rngs=rngs)
         if cfg.action_head == "discrete":
             self.trans_head = TranslationHead(C, Cv, cfg.final_dim, cfg.patch, cfg.upsample, dtype=dt, rngs=rngs)
             feat = 4 * Cv + 4 * C + 4 * Cv + (2 * C + Cv if cfg.local_head else 0)

@@ -127,8 +127,10 @@ class PerceiverIO(nnx.Module):
 
     def __init__(self, token_dim: int, num_latents: int, latent_dim: int, depth: int, latent_heads: int,
                  latent_dim_head: int, cross_heads: int = 1, cross_dim_head: int = 64, ffn_mult: int = 4,
-                 input_dropout: float = 0.0, attn_dropout: float = 0.0, *, dtype=jnp.float32, rngs: nnx.Rngs):
+                 input_dropout: float = 0.0, attn_dropout: float = 0.0, *, decoder_residual: bool = False,
+                 dtype=jnp.float32, rngs: nnx.Rngs):
         self.dtype = dtype
+        self.decoder_residual = bool(decoder_residual)
         # PerAct: latents ~ N(0, 1).
         self.latents = nnx.Param(jax.random.normal(rngs.params(), (num_latents, latent_dim), jnp.float32))
         self.enc_norm_q = _ln(latent_dim, rngs)
@@ -154,4 +156,6 @@ class PerceiverIO(nnx.Module):
         for blk, k in zip(self.blocks, keys[1:]):
             x = blk(x, k)
         out = self.dec_attn(self.dec_norm_q(tokens).astype(self.dtype), self.dec_norm_ctx(x).astype(self.dtype))
+        if self.decoder_residual:  # Perceiver IO's query residual (PerAct leaves it out)
+            out = out + tokens.astype(out.dtype)
         return out, x

@@ -19,7 +19,7 @@ from flax import nnx
 
 from gem3d_jax import checkpoint as ckpt_lib
 from gem3d_jax import config as config_lib
-from gem3d_jax import parallel, trainer
+from gem3d_jax import parallel, rundir, trainer
 from gem3d_jax.policy import data as data_lib
 from gem3d_jax.policy import distill as distill_lib
 from gem3d_jax.policy import train_step as ts_lib
@@ -67,17 +67,17 @@ def train(run: PolicyRun, *, progress: bool = True, stop_after: int | None = Non
     and, for the methods that need one, ``run.teacher`` must name a pretraining run (``experiments/`` collects and
     pretrains what is missing). Returns the summary of :func:`gem3d_jax.trainer.run` (without the state) plus
     ``transitions``."""
+    from gem3d_jax.pretrain.train import check_episodes
+
     run, tok = prepare_config(run)
     cfg = run.policy
     workdir = run.workdir
-    needs_teacher = cfg.uses_teacher or cfg.distill == "pretrain_finetune"
-    if needs_teacher and not run.teacher:
-        raise ValueError(f"policy.distill={cfg.distill!r} needs a teacher: set run.teacher to a pretraining run "
-                         "directory (python -m experiments.policy pretrains the preset's own when none is given)")
-    if needs_teacher and not os.path.exists(os.path.join(run.teacher, "config.json")):
-        raise FileNotFoundError(f"teacher {run.teacher}: no pretraining run there (config.json missing)")
-    os.makedirs(workdir, exist_ok=True)
+    # before anything is written: the directory's kind and config, the teacher (a pretraining run matching the
+    # policy) and the demonstrations
     ckpt_lib.check_config(workdir, run, ignore=("workdir", "train.devices"))
+    needs_teacher = rundir.teacher_of(run) is not None
+    check_episodes(run.data.root, run.data.tasks)
+    os.makedirs(workdir, exist_ok=True)
     ckpt_lib.write_json_atomic(os.path.join(workdir, "config.json"), config_lib.to_dict(run))
     ckpt_lib.write_json_atomic(os.path.join(workdir, "tokenizer.json"), tok.to_dict())
 

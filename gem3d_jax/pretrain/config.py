@@ -7,31 +7,36 @@ says so in its comment ("paper: not given") with our value and why (docs/PAPER.m
 imports no jax (command-line ``--help`` stays fast). Also here: ``BaselineConfig`` (the ManiGaussian-style
 reconstruction baseline) and the run schema ``PretrainRun`` with its parts (data, splatting, training loop); the
 presets are built in ``experiments/configs.py``.
+
+Every class declares its fields' domains (``_domains``, see ``gem3d_jax.config``) and checks them, with its own
+cross-field rules, whenever it is built; :func:`validate` holds the rules that span a whole run (image size against
+the extractor, rendering schedule against the training length) and runs when a ``PretrainRun`` is built or loaded.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from envs import workspace
-from gem3d_jax.config import CollectConfig
-from gem3d_jax.geometry.bounds import Bounds, bounds_array
+from envs.tasks import LOADABLE as _TASKS
+from gem3d_jax.config import (BOUNDS, FLAG, IMAGE_SIDE, LR, SEED, Checked, CollectConfig, Domain, count, number,
+                              one_of, optional, seq, text)
+from gem3d_jax.errors import ConfigError, ConfigWarning
+from gem3d_jax.geometry.bounds import bounds_array
 
 __all__ = ["Encoder2DConfig", "Extractor3DConfig", "ReconstructorConfig", "GaussianConfig", "LossConfig",
-           "GEM3DConfig", "BaselineConfig", "PretrainDataConfig", "SplatConfig", "PretrainTrainConfig", "PretrainRun"]
+           "GEM3DConfig", "BaselineConfig", "PretrainDataConfig", "SplatConfig", "PretrainTrainConfig", "PretrainRun",
+           "validate"]
 
-
-def _check_positive(name: str, value, allow_zero: bool = False) -> None:
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-    if not ok or (value < 0 if allow_zero else value <= 0):
-        raise ValueError(f"{name} must be a {'non-negative' if allow_zero else 'positive'} number, got {value!r}")
+RGB = seq(number(0.0, 1.0), length=3)
 
 
 @dataclass(frozen=True)
-class Encoder2DConfig:
+class Encoder2DConfig(Checked):
     """The 2D encoder that gives per-pixel features (paper: frozen DINOv2 ViT-S/14, 384-d).
 
     kind: 'cnn' (default: ``SmallCNN`` trained with the pretraining losses, because no weights can be downloaded;
@@ -49,11 +54,14 @@ class Encoder2DConfig:
     dino_image_size: int = 224
     dino_freeze: bool = True
 
-    def __post_init__(self):
-        if self.kind not in ("cnn", "dinov2"):
-            raise ValueError(f"Encoder2DConfig.kind must be 'cnn' or 'dinov2', got {self.kind!r}")
-        _check_positive("Encoder2DConfig.out_dim", self.out_dim)
-        _check_positive("Encoder2DConfig.cnn_width", self.cnn_width)
+    # dino_image_size: 14 to 1792 px (1792: ManiGaussian's DINOv2 option), a multiple of the ViT's 14-px patch
+    _domains = dict(kind=one_of("cnn", "dinov2"), out_dim=count(), cnn_width=count(), dino_image_size=count(14, 1792),
+                    dino_freeze=FLAG)
+
+    def _rules(self) -> None:
+        if self.dino_image_size % 14:
+            raise ConfigError("Encoder2DConfig.dino_image_size", self.dino_image_size,
+                              "must be a multiple of 14 (the ViT-S/14 patch)")
 
     @property
     def feature_dim(self) -> int:
@@ -62,7 +70,7 @@ class Encoder2DConfig:
 
 
 @dataclass(frozen=True)
-class Extractor3DConfig:
+class Extractor3DConfig(Checked):
     """The 3D feature extractor (Alg. 1): 2D features -> points -> voxels -> fusion 3D U-Net -> F.
 
     D: voxel grid side (paper 100; default 48: 1.33 cm voxels over our 0.64 m box, docs/PAPER.md §9).
@@ -87,18 +95,15 @@ class Extractor3DConfig:
     norm_groups: int = 4
     encoder2d: Encoder2DConfig = field(default_factory=Encoder2DConfig)
 
-    def __post_init__(self):
-        _check_positive("Extractor3DConfig.D", self.D)
-        _check_positive("Extractor3DConfig.fps_sample_num", self.fps_sample_num)
-        _check_positive("Extractor3DConfig.feat_dim", self.feat_dim)
-        _check_positive("Extractor3DConfig.min_points", self.min_points, allow_zero=True)
-        if np.shape(self.bounds) != (6,):
-            raise ValueError(f"Extractor3DConfig.bounds must be 6 finite numbers with max > min, got {self.bounds}")
-        try:
-            Bounds.of(self.bounds)
-        except ValueError as e:
-            raise ValueError(f"Extractor3DConfig.bounds must be 6 finite numbers with max > min, got {self.bounds}: "
-                             f"{e}") from None
+    # D: 4 to 160 (paper 100; the D^3 x feat_dim float32 volume is 2 GB per scene at 160 and feat_dim 128)
+    _domains = dict(D=count(4, 160), bounds=BOUNDS, fps_sample_num=count(), min_points=count(0),
+                    unet_channels=seq(count(), min_len=1, max_len=6), feat_dim=count(),
+                    unet_upsample=one_of("trilinear", "nearest"), norm_groups=count())
+
+    def _rules(self) -> None:
+        if self.min_points > self.fps_sample_num:
+            raise ConfigError("Extractor3DConfig.min_points", self.min_points,
+                              f"must be <= fps_sample_num={self.fps_sample_num} (else every scene counts as empty)")
 
     def bounds_array(self) -> np.ndarray:
         """(2, 3) float32: row 0 the min corner, row 1 the max corner."""
@@ -106,7 +111,7 @@ class Extractor3DConfig:
 
 
 @dataclass(frozen=True)
-class ReconstructorConfig:
+class ReconstructorConfig(Checked):
     """Seeds (Alg. 2) and Snowflake point recovery (§3.1.2).
 
     d: seed grid side, d^3 learnable voxel queries / seeds (paper 7 -> 343).
@@ -154,18 +159,23 @@ class ReconstructorConfig:
     knn_pos_scale: float = 10.0
     merge_input: bool = True
 
-    def __post_init__(self):
-        _check_positive("ReconstructorConfig.d", self.d)
+    # d: 1 to 16 seeds per side (paper 7: 343 seeds; 16^3 = 4096 queries attend over F); up_factors 1 to 8 per stage
+    _domains = dict(d=count(1, 16), query_dim=count(), coarse_heads=count(), coarse_layers=count(0), use_dca=FLAG,
+                    dca_heads=count(), dca_points=count(), dca_layers=count(0),
+                    dca_offset_range=number(0.0, lo_open=True),
+                    cpb_hidden=count(), cpb_scale=number(0.0, lo_open=True), nodca_pool=optional(count()),
+                    ffn_mult=count(), use_snowflake=FLAG, up_factors=seq(count(1, 8), max_len=4),
+                    disp_scales=seq(number(0.0, lo_open=True), max_len=4), spd_dim=count(), n_knn=count(),
+                    knn_pos_scale=number(0.0, lo_open=True), merge_input=FLAG)
+
+    def _rules(self) -> None:
         if len(self.up_factors) != len(self.disp_scales):
-            raise ValueError(f"up_factors {self.up_factors} and disp_scales {self.disp_scales} differ in length")
-        for r in self.up_factors:
-            if not isinstance(r, (int, np.integer)) or r < 1:
-                raise ValueError(f"up_factors must be positive ints, got {self.up_factors}")
-        for s in self.disp_scales:
-            _check_positive("ReconstructorConfig.disp_scales[i]", s)
-        if self.query_dim % self.dca_heads or self.query_dim % self.coarse_heads:
-            raise ValueError(f"query_dim {self.query_dim} must be divisible by dca_heads {self.dca_heads} "
-                             f"and coarse_heads {self.coarse_heads}")
+            raise ConfigError("ReconstructorConfig.up_factors", self.up_factors,
+                              f"must have as many stages as disp_scales {self.disp_scales}")
+        for heads in ("dca_heads", "coarse_heads"):
+            if self.query_dim % getattr(self, heads):
+                raise ConfigError("ReconstructorConfig.query_dim", self.query_dim,
+                                  f"must be divisible by {heads}={getattr(self, heads)}")
 
     @property
     def num_seeds(self) -> int:
@@ -187,7 +197,7 @@ class ReconstructorConfig:
 
 
 @dataclass(frozen=True)
-class GaussianConfig:
+class GaussianConfig(Checked):
     """The Gaussian regressor (ResNetFC on trilinear F + PE(xyz)), §3.1.3.
 
     hidden / n_blocks / combine_layer: ResNetFC size (ManiGaussian 512 / 5 / 3; ours 128 / 4 / 3 for the size budget).
@@ -212,14 +222,19 @@ class GaussianConfig:
     scale_init: float = 0.01
     out_gain: float = 0.1
 
-    def __post_init__(self):
-        if not 0 < self.scale_min < self.scale_init < self.scale_max:
-            raise ValueError(f"need 0 < scale_min < scale_init < scale_max, got "
-                             f"{self.scale_min}, {self.scale_init}, {self.scale_max}")
+    _domains = dict(hidden=count(), n_blocks=count(), combine_layer=count(0), pe_freqs=count(0, 16),
+                    pe_factor=number(0.0, lo_open=True), opacity_bias=number(-20.0, 20.0),
+                    scale_min=number(0.0, 1.0, lo_open=True), scale_max=number(0.0, 1.0, lo_open=True),
+                    scale_init=number(0.0, 1.0, lo_open=True), out_gain=number(0.0))
+
+    def _rules(self) -> None:
+        if not self.scale_min < self.scale_init < self.scale_max:
+            raise ConfigError("GaussianConfig.scale_init", self.scale_init, f"must lie strictly between scale_min="
+                              f"{self.scale_min} and scale_max={self.scale_max}")
 
 
 @dataclass(frozen=True)
-class LossConfig:
+class LossConfig(Checked):
     """Loss terms and weights (§3.1, App. A.3).
 
     rec_weight / rend_weight: L = rec_weight * L_rec + rend_weight * L_rend (paper: not given). L_rec is the sum over
@@ -241,14 +256,17 @@ class LossConfig:
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     log_ssim: bool = True
 
-    def __post_init__(self):
-        _check_positive("LossConfig.rec_weight", self.rec_weight, allow_zero=True)
-        _check_positive("LossConfig.rend_weight", self.rend_weight, allow_zero=True)
-        _check_positive("LossConfig.focal_gamma", self.focal_gamma, allow_zero=True)
+    _domains = dict(rec_weight=number(0.0), rend_weight=number(0.0), focal_gamma=number(0.0, 10.0),
+                    render_delta=count(0), repeat_schedule=seq(count(1, 64), max_len=16), background=RGB,
+                    log_ssim=FLAG)
+
+    def _rules(self) -> None:
+        if self.rec_weight == 0 and self.rend_weight == 0:
+            raise ConfigError("LossConfig.rec_weight", self.rec_weight, "and rend_weight may not both be 0 (no loss)")
 
 
 @dataclass(frozen=True)
-class GEM3DConfig:
+class GEM3DConfig(Checked):
     """Everything of the pretraining model and its loss. ``D`` / ``bounds`` / ``bounds_array()`` delegate to the
     extractor (the policy checks its teacher through them)."""
 
@@ -280,7 +298,7 @@ class GEM3DConfig:
 
 
 @dataclass(frozen=True)
-class BaselineConfig:
+class BaselineConfig(Checked):
     """extractor: as GEM3D's (share it for a fair comparison). gaussians: the ResNetFC head (ManiGaussian 512 hidden,
     5 blocks; scale_max 0.05 is its clamp, scale_init 0.02 its bias). background: compositing colour.
     chamfer_stage: which gt_points_i its centres are compared with in the metrics (the densest, 3)."""
@@ -290,6 +308,8 @@ class BaselineConfig:
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     chamfer_stage: int = 3
     log_ssim: bool = True
+
+    _domains = dict(background=RGB, chamfer_stage=count(0, 4), log_ssim=FLAG)
 
     @property
     def D(self) -> int:
@@ -311,12 +331,11 @@ class BaselineConfig:
         return dataclasses.replace(cfg, **overrides) if overrides else cfg
 
 
-
 # --------------------------------------------------------------------------------------------------------- the run
 
 
 @dataclass(frozen=True)
-class PretrainDataConfig:
+class PretrainDataConfig(Checked):
     """Where the episodes are and how frames are used."""
 
     root: str = "data/pretrain"  # episodes root (root/<task>/episode_*.npz, surround8 rig)
@@ -326,15 +345,20 @@ class PretrainDataConfig:
     heldout_episodes: int = 2  # per task, the last episodes (by file order) are held out for evaluation
     fps_pool: int = 16384  # fused cloud is randomly subsampled to this before FPS (cost bound)
 
+    _domains = dict(root=text(nonempty=True), tasks=seq(one_of(*_TASKS)), input_views=one_of("all", "front"),
+                    num_sup_views=count(0, 8), heldout_episodes=count(0), fps_pool=count())
+
 
 @dataclass(frozen=True)
-class SplatConfig:
+class SplatConfig(Checked):
     backend: str = "auto"  # 'auto' (GPU kernel where it runs, else tiled XLA) | 'tiled' | 'pallas' | 'dense'
     tile_capacity: int = 1024  # Gaussians per 16x16 tile list (overflow drops the farthest; counted)
 
+    _domains = dict(backend=one_of("auto", "tiled", "pallas", "dense"), tile_capacity=count(1, 1 << 20))
+
 
 @dataclass(frozen=True)
-class PretrainTrainConfig:
+class PretrainTrainConfig(Checked):
     steps: int = 2000
     batch_size: int = 1  # per device (paper: 1); the global batch is batch_size x devices
     devices: int = 0  # data-parallel devices; 0 = all visible
@@ -348,9 +372,15 @@ class PretrainTrainConfig:
     eval_frames: int = 16  # held-out frames evaluated at the end (0 = skip)
     eval_height: int = 0  # novel-view render size at evaluation (0 = the data's)
 
+    _domains = dict(steps=count(), batch_size=count(), devices=count(0), fast_compile=FLAG, lr=LR,
+                    weight_decay=number(0.0, 1.0), repeats=seq(count(1, 64), max_len=16), seed=SEED,
+                    log_every=count(), ckpt_every=count(), eval_frames=count(0),
+                    eval_height=Domain(lambda v: v == 0 or IMAGE_SIDE.check(v) is None,
+                                       f"0 (the data's size) or {IMAGE_SIDE.text}"))
+
 
 @dataclass(frozen=True)
-class PretrainRun:
+class PretrainRun(Checked):
     """A pretraining run: ``python -m experiments.pretrain`` (its ``config.json``): GEM3D or the ManiGaussian-style
     baseline."""
 
@@ -363,3 +393,44 @@ class PretrainRun:
     collect: CollectConfig = field(default_factory=CollectConfig)
     splat: SplatConfig = field(default_factory=SplatConfig)
     train: PretrainTrainConfig = field(default_factory=PretrainTrainConfig)
+    kind: str = "pretrain"  # what config.json records: the kind of run (a policy run says 'policy')
+
+    _domains = dict(preset=text(nonempty=True), method=one_of("gem3d", "manigaussian"), workdir=text(nonempty=True),
+                    kind=one_of("pretrain"))
+    _cli_root = True  # errors name fields as the command line does ('train.steps')
+
+    def _rules(self) -> None:
+        validate(self)
+
+
+def validate(run: PretrainRun) -> None:
+    """The cross-field rules of a pretraining run (ConfigError naming the dotted field; ConfigWarning for settings
+    that run but not as meant). Runs whenever a ``PretrainRun`` is built or loaded from a config.json.
+
+    * the collected images hold at least ``fps_sample_num`` pixels per view (FPS draws N of one view's points);
+    * ``data.heldout_episodes`` < ``collect.episodes`` (some episodes are left to train on);
+    * ``data.fps_pool`` >= the densest ground-truth set (``model.recon.stage_sizes[-1]``);
+    * 'manigaussian' renders to learn (``data.num_sup_views`` > 0); ``baseline.chamfer_stage`` is a model stage;
+    * warning: ``model.loss.render_delta`` >= ``train.steps`` with supervision views (rendering never starts).
+    """
+    ext = run.model.extractor if run.method == "gem3d" else run.baseline.extractor
+    pixels = run.collect.height * run.collect.width
+    if pixels < ext.fps_sample_num:
+        raise ConfigError("collect.height", run.collect.height,
+                          f"x collect.width={run.collect.width} = {pixels} pixels must be >= the extractor's "
+                          f"fps_sample_num={ext.fps_sample_num} (FPS samples N points of one view)")
+    if run.data.heldout_episodes >= run.collect.episodes:
+        raise ConfigError("data.heldout_episodes", run.data.heldout_episodes,
+                          f"must be < collect.episodes={run.collect.episodes} (episodes are left to train on)")
+    if run.data.fps_pool < run.model.stage_sizes[-1]:
+        raise ConfigError("data.fps_pool", run.data.fps_pool, f"must be >= {run.model.stage_sizes[-1]} points (the "
+                                                              "densest ground-truth set)")
+    if run.method == "manigaussian" and run.data.num_sup_views == 0:
+        raise ConfigError("data.num_sup_views", 0, "must be > 0 for method 'manigaussian' (it trains by rendering)")
+    if run.baseline.chamfer_stage > len(run.model.recon.up_factors):
+        raise ConfigError("baseline.chamfer_stage", run.baseline.chamfer_stage,
+                          f"must be <= {len(run.model.recon.up_factors)} (the model's densest stage)")
+    if run.method == "gem3d" and run.data.num_sup_views > 0 and run.model.loss.render_delta >= run.train.steps:
+        warnings.warn(f"model.loss.render_delta={run.model.loss.render_delta} >= train.steps={run.train.steps}: "
+                      "rendering never starts and the Gaussian head stays untrained (data.num_sup_views 0 makes a "
+                      "geometry-only run)", ConfigWarning, stacklevel=2)

@@ -31,11 +31,12 @@ from gem3d_jax import geometry as geo
 from gem3d_jax.pretrain.config import PretrainDataConfig  # noqa: F401  (re-exported)
 
 
-def _frame_cloud(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """Fused, cropped world cloud (P, 3) of one frame's views. depth (V,H,W) metres."""
+def _frame_cloud(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, bounds: np.ndarray, seg: np.ndarray | None = None):
+    """Fused, cropped world cloud (P, 3) of one frame's views. depth (V,H,W) metres. With ``seg`` (V,H,W) geom
+    ids, returns (cloud, (P,) the geom id of each point)."""
     V, H, W = depth.shape
     j, i = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    pts = []
+    pts, labels = [], []
     for v in range(V):
         z = depth[v]
         x = (j - K[v, 0, 2]) * z / K[v, 0, 0]
@@ -43,14 +44,20 @@ def _frame_cloud(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, bounds: np.n
         cam = np.stack([x, y, z], -1)[z > 0]
         world = cam @ c2w[v, :3, :3].T + c2w[v, :3, 3]
         pts.append(world)
+        if seg is not None:
+            labels.append(seg[v][z > 0])
     p = np.concatenate(pts, 0)
     inside = np.all((p >= bounds[0]) & (p <= bounds[1]), axis=-1)
-    return p[inside].astype(np.float32)
+    if seg is None:
+        return p[inside].astype(np.float32)
+    return p[inside].astype(np.float32), np.concatenate(labels)[inside]
 
 
-def fused_cloud(ep: ep_lib.Episode, slot: int, bounds: np.ndarray) -> np.ndarray:
-    """The full fused multi-view GT cloud (P, 3) of image slot ``slot`` (evaluation uses it whole)."""
-    return _frame_cloud(ep.depth(slot), np.asarray(ep["K"]), np.asarray(ep["cam2world"]), bounds)
+def fused_cloud(ep: ep_lib.Episode, slot: int, bounds: np.ndarray, with_geoms: bool = False):
+    """The full fused multi-view GT cloud (P, 3) of image slot ``slot`` (evaluation uses it whole); with
+    ``with_geoms`` also the (P,) MuJoCo geom id of each point (the episode's stored segmentation)."""
+    seg = np.asarray(ep["seg"][slot]) if with_geoms else None
+    return _frame_cloud(ep.depth(slot), np.asarray(ep["K"]), np.asarray(ep["cam2world"]), bounds, seg)
 
 
 def _gt_cache_path(path: str, n: int, bounds: np.ndarray, pool: int) -> str:

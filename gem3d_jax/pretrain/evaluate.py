@@ -100,10 +100,13 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
 
     from envs import episodes as ep_lib
 
-    full = []
+    full, geoms = [], []
     for i in idx:
         ep = ep_lib.read(held.paths[i])
-        full.append(data_lib.fused_cloud(ep, int(held.slots[i]), bounds))
+        has_seg = "seg" in ep.arrays
+        c = data_lib.fused_cloud(ep, int(held.slots[i]), bounds, with_geoms=has_seg)
+        full.append(c[0] if has_seg else c)
+        geoms.append(c[1] if has_seg else None)
     cd_full = np.array([float(geo.chamfer_l2(jnp.asarray(preds[a]), jnp.asarray(full[a]), jnp.asarray(masks[a])))
                         for a in range(len(idx))])
     gt_sub = held.gt[idx, :n_final]
@@ -116,6 +119,16 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
     mi, mv = geo.farthest_point_sample(jnp.asarray(tr), jnp.ones(len(tr), bool), n_final)
     mean_cloud = jnp.asarray(tr)[mi]
     cd_mean = np.array([float(geo.chamfer_l2(mean_cloud, jnp.asarray(full[a]))) for a in range(len(idx))])
+    # how well the points follow the movable objects (the episodes' segmentation names each point's geom)
+    cover, cover_mean = [], []
+    for a, i in enumerate(idx):
+        if geoms[a] is None:
+            continue
+        env = envs.load(held.tasks[i])
+        objs = movable_objects(env.mj_model, env.hand_body)
+        cover.append(object_coverage(preds[a][masks[a]], full[a], geoms[a], objs))
+        cover_mean.append(object_coverage(np.asarray(mean_cloud), full[a], geoms[a], objs))
+    cover, cover_mean = _coverage_fractions(cover), _coverage_fractions(cover_mean)
 
     psnr_full = np.asarray(metrics_lib.psnr(jnp.asarray(renders), jnp.asarray(gts)))  # (F, V)
     # PSNR over the pixels that see the workspace (the Gaussians cannot reproduce the floor outside the bounds)
@@ -139,11 +152,49 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
         "psnr": float(np.mean(psnr)), "psnr_full_image": float(np.mean(psnr_full[np.isfinite(psnr_full)])),
         "ssim": float(np.nanmean(ssim)),
         "input_dependence_pairs": pairs_ok,
+        "object_coverage": cover, "object_coverage_min": min(cover.values()) if cover else float("nan"),
+        "object_coverage_mean_cloud": cover_mean, "cover_radius": COVER_RADIUS,
         "cross_chamfer_diag": float(np.mean(diag)), "cross_chamfer_offdiag": float(np.mean(cross[~np.eye(len(idx), dtype=bool)])) if len(idx) > 1 else float("nan"),
     }
     if write_images:
         _write_strip(write_images, held, idx, renders, gts)
     return res
+
+
+COVER_RADIUS = 0.03  # metres: an object point counts as covered with a predicted point this close
+
+
+def movable_objects(mj_model, gripper_body: int) -> dict[str, np.ndarray]:
+    """The scene's movable objects: every body tree that has a joint, the gripper's excepted. Returns
+    {root body name: (n,) int geom ids of the tree}."""
+    roots = {int(mj_model.body_rootid[mj_model.jnt_bodyid[j]]) for j in range(mj_model.njnt)}
+    roots.discard(int(mj_model.body_rootid[gripper_body]))
+    geom_root = np.asarray(mj_model.body_rootid)[np.asarray(mj_model.geom_bodyid)]
+    return {mj_model.body(r).name: np.nonzero(geom_root == r)[0] for r in sorted(roots)}
+
+
+def object_coverage(pred: np.ndarray, cloud: np.ndarray, geoms: np.ndarray, objects: dict,
+                    radius: float = COVER_RADIUS) -> dict[str, tuple[int, int]]:
+    """For each object: (its ground-truth points with a predicted point within ``radius``, its points).
+
+    pred (N, 3) predicted points; cloud (P, 3) the fused ground-truth cloud with geoms (P,) the geom id of each
+    point; objects: :func:`movable_objects`."""
+    out = {}
+    for name, ids in objects.items():
+        pts = cloud[np.isin(geoms, ids)]
+        if len(pts) == 0:
+            out[name] = (0, 0)
+            continue
+        d2 = np.min(np.sum((pts[:, None, :] - pred[None, :, :]) ** 2, -1), axis=1)
+        out[name] = (int(np.sum(d2 <= radius**2)), len(pts))
+    return out
+
+
+def _coverage_fractions(counts: list[dict]) -> dict[str, float]:
+    """Pooled over frames: {object: covered points / points} (objects never seen are left out)."""
+    names = counts[0].keys() if counts else ()
+    tot = {n: (sum(c[n][0] for c in counts), sum(c[n][1] for c in counts)) for n in names}
+    return {n: hit / n_pts for n, (hit, n_pts) in tot.items() if n_pts > 0}
 
 
 @jax.jit

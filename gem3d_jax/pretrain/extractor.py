@@ -12,6 +12,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 from gem3d_jax import geometry as geo
+from gem3d_jax import inputs
+from gem3d_jax.errors import InputError
 from gem3d_jax.nn.dinov2 import DinoV2ViTS14
 from gem3d_jax.nn.encoders2d import DinoV2Encoder, SmallCNN
 from gem3d_jax.nn.unet3d import UNet3D
@@ -28,8 +30,10 @@ class Extractor3D(nnx.Module):
     the caller); valid (B, H, W) bool (depth hit). Returns F (B, D, D, D, feat_dim) and aux:
       'points' (B, N, 3) the FPS'd cropped cloud, 'point_mask' (B, N) bool, 'point_rgb' (B, N, 3),
       'num_points' (B,) int32 valid points inside the bounds before FPS, 'ok' (B,) bool (num_points >= min_points),
-      'num_empty' () int32 count of not-ok scenes, 'occ' (B, D, D, D, 10) the occupancy volume.
-    A not-ok scene (crop left fewer than ``min_points``) gets F = 0 exactly and no NaN anywhere.
+      'num_empty' () int32 count of not-ok scenes, 'occ' (B, D, D, D, 10) the occupancy volume,
+      'bad_input' (B,) bool: a non-finite rgb pixel or a non-finite point marked valid (the flag inside jit).
+    A not-ok scene (crop left fewer than ``min_points``) gets F = 0 exactly and no NaN anywhere. Called on concrete
+    arrays (outside jit), bad input raises InputError naming the frame before anything runs (gem3d_jax/inputs.py).
     """
 
     def __init__(self, cfg: Extractor3DConfig, *, dino: DinoV2ViTS14 | None = None, rngs: nnx.Rngs):
@@ -62,8 +66,13 @@ class Extractor3D(nnx.Module):
 
     def __call__(self, rgb: jax.Array, points: jax.Array, valid: jax.Array) -> tuple[jax.Array, dict]:
         if rgb.ndim != 4 or rgb.shape[-1] != 3 or points.shape != rgb.shape or valid.shape != rgb.shape[:3]:
-            raise ValueError(f"Extractor3D expects rgb (B,H,W,3), points (B,H,W,3), valid (B,H,W); got "
+            raise InputError(f"Extractor3D expects rgb (B,H,W,3), points (B,H,W,3), valid (B,H,W); got "
                              f"{rgb.shape}, {points.shape}, {valid.shape}")
+        if inputs.is_concrete(rgb, points, valid):
+            inputs.check_unit_interval("rgb", rgb)
+            inputs.check_finite("points", points, where=valid)
+        bad_input = ~jnp.all(jnp.isfinite(rgb), axis=(1, 2, 3)) | jnp.any(
+            valid.astype(bool) & ~jnp.all(jnp.isfinite(points), -1), axis=(1, 2))
         cfg = self.cfg
         bounds = cfg.bounds_array()
         feats2d = self.encoder2d(rgb)  # (B, H, W, C2d)
@@ -74,5 +83,5 @@ class Extractor3D(nnx.Module):
         ok = count >= cfg.min_points
         F = jnp.where(ok[:, None, None, None, None], F, 0.0)
         aux = dict(points=sp, point_mask=smask, point_rgb=sc, num_points=count, ok=ok,
-                   num_empty=jnp.sum((~ok).astype(jnp.int32)), occ=occ)
+                   num_empty=jnp.sum((~ok).astype(jnp.int32)), occ=occ, bad_input=bad_input)
         return F, aux

@@ -75,7 +75,9 @@ class GEM3D(nnx.Module):
     Returns a dict:
       'F' (B, D, D, D, feat_dim); 'points' tuple of (B, n_i, 3) world metres, one per ``cfg.recon.stage_ids``
       (seeds first; 4 sets with Snowflake, 2 without); 'gaussians' Gaussians with (B, N_final, ...) leaves or None;
-      'aux' the extractor's aux dict (+ 'dca_sample_points' with DCA).
+      'aux' the extractor's aux dict (+ 'dca_sample_points' with DCA; 'bad_input' (B,) flags non-finite input).
+    Concrete (un-jitted) input is checked first by the extractor: a NaN pixel or point raises InputError naming the
+    frame (gem3d_jax/inputs.py lists which paths check).
     """
 
     def __init__(self, cfg: GEM3DConfig, *, dino: DinoV2ViTS14 | None = None, rngs: nnx.Rngs):

@@ -20,7 +20,8 @@ from flax import nnx
 
 from gem3d_jax import checkpoint as ckpt_lib
 from gem3d_jax import config as config_lib
-from gem3d_jax import parallel, state_io, train_utils, trainer
+from gem3d_jax import parallel, rundir, state_io, train_utils, trainer
+from gem3d_jax.errors import ConfigError, MissingDataError
 from gem3d_jax.pretrain import data as data_lib
 from gem3d_jax.pretrain import losses
 from gem3d_jax.pretrain.baseline import ManiGaussianBaseline, baseline_loss
@@ -35,7 +36,7 @@ def build_model(run, seed: int | None = None):
         return GEM3D(run.model, rngs=rngs)
     if run.method == "manigaussian":
         return ManiGaussianBaseline(run.baseline, rngs=rngs)
-    raise ValueError(f"unknown pretraining method {run.method!r}; choose 'gem3d' or 'manigaussian'")
+    raise ConfigError("method", run.method, "must be one of 'gem3d', 'manigaussian'")
 
 
 def render_fn_for(run):
@@ -62,12 +63,10 @@ def init_state(run):
 def restore_model(workdir: str, step: int | None = None):
     """Rebuild (run config, model with trained parameters) from a pretraining run directory.
 
-    Uses ``export/params.npz`` (parameters only) when present, else the latest orbax checkpoint.
+    Uses ``export/params.npz`` (parameters only) when present, else the latest orbax checkpoint. A directory of
+    another kind, or without config.json, raises DataError / MissingDataError (``gem3d_jax.rundir``).
     """
-    d = ckpt_lib.read_config_dict(workdir)
-    if d is None:
-        raise FileNotFoundError(f"{workdir} holds no config.json: not a pretraining run directory")
-    run = config_lib.from_dict(PretrainRun, d)
+    run = rundir.read_run(workdir, "pretrain")
     model, opt, graphdef, state = init_state(run)
     export = os.path.join(workdir, "export", "params.npz")
     if step is None and os.path.exists(export):
@@ -80,13 +79,25 @@ def restore_model(workdir: str, step: int | None = None):
     return run, model
 
 
+def check_episodes(root: str, tasks) -> None:
+    """MissingDataError naming the tasks of ``tasks`` that have no episode under ``root`` (``experiments/``
+    collects them first)."""
+    from envs import episodes as ep_lib
+
+    missing = [t for t in tasks if not ep_lib.list_episodes(root, t)]
+    if missing:
+        raise MissingDataError(f"no episodes of {missing} under {root} (data.root); collect them with python -m "
+                               f"experiments.collect, or let the CLI collect them (collect.auto)")
+
+
 def train(run: PretrainRun, *, progress: bool = True, stop_after: int | None = None) -> dict:
     """Train (or resume) the run in ``run.workdir`` on the episodes under ``run.data.root`` (collected beforehand:
     ``experiments/`` collects missing ones). ``stop_after``: return after this many steps of this call (tests use it
     to simulate an interruption). Returns the summary of :func:`gem3d_jax.trainer.run` (without the state)."""
     workdir = run.workdir
+    ckpt_lib.check_config(workdir, run, ignore=("workdir", "train.devices"))  # before anything is written
+    check_episodes(run.data.root, run.data.tasks)
     os.makedirs(workdir, exist_ok=True)
-    ckpt_lib.check_config(workdir, run, ignore=("workdir", "train.devices"))
     ckpt_lib.write_json_atomic(os.path.join(workdir, "config.json"), config_lib.to_dict(run))
 
     bounds = run.model.bounds_array()
@@ -108,11 +119,9 @@ def train(run: PretrainRun, *, progress: bool = True, stop_after: int | None = N
     if run.method == "gem3d":
         cfg, loss_fn, delta = run.model, losses.pretrain_loss, run.model.loss.render_delta
         use_views = run.data.num_sup_views > 0
-    else:
+    else:  # PretrainRun's validate() refuses num_sup_views 0 for the baseline (it trains by rendering)
         cfg, loss_fn, delta = run.baseline, baseline_loss, 0
         use_views = True
-        if run.data.num_sup_views == 0:
-            raise ValueError("the ManiGaussian-style baseline trains by rendering: data.num_sup_views must be > 0")
     steps: dict = {}
 
     def step_for(step: int):
