@@ -64,11 +64,35 @@ def main(argv=None) -> int:
         from gem3d_jax.checkpoint import write_json_atomic
         from gem3d_jax.pretrain import evaluate
 
-        res = evaluate.evaluate(run.workdir, write_images=os.path.join(run.workdir, "novel_views.png"))
+        print("evaluating on the held-out frames ...", flush=True)
+        png = os.path.join(run.workdir, "novel_views.png")
+        res = evaluate.evaluate(run.workdir, write_images=png)
         write_json_atomic(os.path.join(run.workdir, "eval.json"), res)
-        print("held-out: " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in res.items()),
-              flush=True)
+        print(summary_lines(res, run.workdir, png), flush=True)
     return 0
+
+
+def summary_lines(res: dict, workdir: str, png: str) -> str:
+    """The held-out evaluation in plain words (eval.json keeps every figure)."""
+    cover = res.get("object_coverage") or {}
+    mean_cover = res.get("object_coverage_mean_cloud") or {}
+    r_cm = 100 * res.get("cover_radius", 0.03)
+    lines = [
+        f"held-out frames ({res.get('frames', '?')}): reconstruction Chamfer-L2 {res['chamfer_full']:.2e} m^2 against "
+        f"{res['chamfer_mean_cloud']:.2e} for the training-mean cloud (lower is better; "
+        f"{res['chamfer_mean_cloud'] / max(res['chamfer_full'], 1e-12):.1f}x closer)",
+    ]
+    if cover:
+        lines.append(f"  object points within {r_cm:.0f} cm of a predicted point: " + ", ".join(
+            f"{k} {100 * v:.0f}% (mean cloud {100 * mean_cover.get(k, float('nan')):.0f}%)" for k, v in cover.items()))
+    lines += [
+        f"  rendered {res['novel_views']} unseen cameras: PSNR {res['psnr']:.1f} dB inside the workspace, SSIM "
+        f"{res['ssim']:.2f}",
+        f"  predictions depend on the input scene: {100 * res['input_dependence_pairs']:.0f}% of frame pairs",
+        f"files: {os.path.join(workdir, 'eval.json')} (every metric), {png} (renders vs ground truth), "
+        f"{os.path.join(workdir, 'export', 'params.npz')} (the teacher's parameters)",
+    ]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

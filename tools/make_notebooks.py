@@ -1,13 +1,23 @@
-"""Writes notebooks/*.ipynb (outputs empty) from the cell sources below: edit here, then run
-``python tools/make_notebooks.py``."""
+"""Writes notebooks/*.ipynb from the cell sources below: edit here, then run ``python tools/make_notebooks.py``
+(outputs empty), or ``python tools/make_notebooks.py --execute DIR`` to execute each notebook on the tiny artefacts
+in DIR (the test suite's session fixture layout: DIR/data, DIR/pretrain, DIR/policy) and store it with its outputs,
+machine paths replaced, so that the notebooks read on a code host. CI executes them again either way."""
+
+import os
+import sys
 
 import nbformat as nbf
 
+PATHS = []
+
 INSTALL = '''# Colab: install the project (skipped when run from a checkout, e.g. by the test suite)
 import os, sys
+REPO_URL = ""  # on Colab: this repository's clone URL (git https URL), or set GEM3D_REPO_URL
 if "google.colab" in sys.modules and not os.path.exists("gem3d-jax"):
-    repo = os.environ.get("GEM3D_REPO_URL", "")  # set it to this repository's clone URL
-    !git clone $repo gem3d-jax && pip install -q -e gem3d-jax
+    REPO_URL = REPO_URL or os.environ.get("GEM3D_REPO_URL", "")
+    if not REPO_URL:
+        raise SystemExit("set REPO_URL in this cell to the clone URL of gem3d-jax, then run it again")
+    !git clone $REPO_URL gem3d-jax && pip install -q -e gem3d-jax
     os.chdir("gem3d-jax")
 os.environ.setdefault("MUJOCO_GL", "egl")
 # Run from notebooks/ or the repository root: make the project importable either way.
@@ -25,6 +35,40 @@ def nb(cells, path):
         out.append(nbf.v4.new_markdown_cell(src) if kind == "md" else nbf.v4.new_code_cell(src))
     n["cells"] = out
     nbf.write(n, path)
+    PATHS.append(path)
+
+
+def execute(path: str, artefacts: str) -> None:
+    """Run ``path`` top to bottom on ``artefacts`` and store it with its outputs (machine paths replaced)."""
+    import time
+
+    from nbclient import NotebookClient
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    n = nbf.read(path, as_version=4)
+    os.environ["GEM3D_TINY_ARTIFACTS"] = os.path.abspath(artefacts)
+    os.environ["MPLBACKEND"] = "module://matplotlib_inline.backend_inline"  # figures become outputs
+    t = time.perf_counter()
+    NotebookClient(n, timeout=900, kernel_name="python3",
+                   resources={"metadata": {"path": os.path.join(root, "notebooks")}}).execute()
+    subs = ((os.path.abspath(artefacts), "<tiny artefacts>"), (root, "<repo>"), (os.path.expanduser("~"), "~"))
+    for c in n.cells:
+        c.get("metadata", {}).pop("execution", None)
+        if c.cell_type == "code":  # library warnings on stderr name this machine's paths and help no reader
+            c["outputs"] = [o for o in c["outputs"] if not (o.get("output_type") == "stream" and o.get("name") == "stderr")]
+        for o in c.get("outputs", []):
+            if o.get("output_type") == "error":
+                raise RuntimeError(f"{path}: a cell failed: {o.get('ename')}: {o.get('evalue')}")
+            if "text" in o:
+                for a, b in subs:
+                    o["text"] = o["text"].replace(a, b)
+            for k, v in o.get("data", {}).items():
+                if k.startswith("text/") and isinstance(v, str):
+                    for a, b in subs:
+                        v = v.replace(a, b)
+                    o["data"][k] = v
+    nbf.write(n, path)
+    print(f"{path}: executed with outputs in {time.perf_counter() - t:.0f} s")
 
 
 nb([
@@ -165,4 +209,8 @@ for shift in ("none", 60.0):
             ax[i, t].imshow(fr[i, t]); ax[i, t].axis("off")
     fig.suptitle(f"policy camera, shift = {shift}"); plt.show()'''),
 ], "notebooks/03_policy.ipynb")
+if "--execute" in sys.argv:
+    art = sys.argv[sys.argv.index("--execute") + 1]
+    for p in PATHS:
+        execute(p, art)
 print("ok")

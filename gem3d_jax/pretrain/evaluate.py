@@ -157,7 +157,7 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
         "cross_chamfer_diag": float(np.mean(diag)), "cross_chamfer_offdiag": float(np.mean(cross[~np.eye(len(idx), dtype=bool)])) if len(idx) > 1 else float("nan"),
     }
     if write_images:
-        _write_strip(write_images, held, idx, renders, gts)
+        _write_strip(write_images, held, idx, renders, gts, preds, masks, full, np.asarray(bounds), res)
     return res
 
 
@@ -203,7 +203,11 @@ def _cross_chamfer(preds, masks, gts, gmasks):
     return jax.vmap(f)(preds, masks)
 
 
-def _write_strip(path: str, held, idx, renders, gts, max_frames: int = 4, max_views: int = 6) -> None:
+def _write_strip(path: str, held, idx, renders, gts, preds=None, masks=None, clouds=None, bounds=None,
+                 res: dict | None = None, max_frames: int = 2, max_views: int = 8) -> None:
+    """The picture of a pretraining run: per held-out frame, its input view, the predicted points next to the
+    ground-truth cloud in 3D (coloured by height), then rendered unseen cameras over their ground truth; the title
+    carries the metrics."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -211,23 +215,44 @@ def _write_strip(path: str, held, idx, renders, gts, max_frames: int = 4, max_vi
 
     nf = min(max_frames, len(idx))
     nv = min(max_views, renders.shape[1])
-    fig, axes = plt.subplots(2 * nf, nv + 1, figsize=(1.6 * (nv + 1), 3.2 * nf))
-    axes = np.atleast_2d(axes)
+    three_d = preds is not None and clouds is not None
+    c0 = 2 if three_d else 1  # columns before the novel views
+    widths = [1.0] + ([2.2] if three_d else []) + [1.0] * nv
+    fig = plt.figure(figsize=(1.7 * sum(widths), 3.4 * nf))
+    gs = fig.add_gridspec(2 * nf, nv + c0, width_ratios=widths)
     for r in range(nf):
         i = idx[r]
-        axes[2 * r, 0].imshow(held.rgb[i, FRONT_VIEW])
-        axes[2 * r, 0].set_title("input (front)", fontsize=7)
-        axes[2 * r + 1, 0].axis("off")
+        ax = fig.add_subplot(gs[2 * r, 0])
+        ax.imshow(held.rgb[i, FRONT_VIEW])
+        ax.set_title("input (front view)", fontsize=7)
+        ax.axis("off")
+        if three_d:
+            for j, (pts, name) in enumerate(((preds[r][masks[r]], "predicted points"), (clouds[r], "ground truth"))):
+                ax = fig.add_subplot(gs[2 * r + j, 1], projection="3d")
+                sub = np.asarray(pts)[:: max(1, len(pts) // 4000)]
+                ax.scatter(sub[:, 0], sub[:, 1], sub[:, 2], c=sub[:, 2], cmap="viridis", s=2.0, linewidths=0)
+                if bounds is not None:
+                    ax.set_xlim(bounds[0][0], bounds[1][0])
+                    ax.set_ylim(bounds[0][1], bounds[1][1])
+                    ax.set_zlim(bounds[0][2], bounds[0][2] + 0.35 * (bounds[1][2] - bounds[0][2]))
+                ax.view_init(elev=35, azim=-160)
+                ax.set_box_aspect(None, zoom=1.45)
+                ax.set_axis_off()
+                ax.set_title(f"{name} ({len(pts)})", fontsize=7)
         for v in range(nv):
-            axes[2 * r, v + 1].imshow(np.clip(renders[r, v], 0, 1))
-            axes[2 * r + 1, v + 1].imshow(np.clip(gts[r, v], 0, 1))
-            if r == 0:
-                axes[0, v + 1].set_title(f"novel {v}: ours", fontsize=7)
-                axes[1, v + 1].set_title("ground truth", fontsize=7)
-    for a in axes.ravel():
-        a.set_xticks([])
-        a.set_yticks([])
+            for j, img, name in ((0, renders[r, v], f"unseen cam {v}: ours"), (1, gts[r, v], "ground truth")):
+                ax = fig.add_subplot(gs[2 * r + j, c0 + v])
+                ax.imshow(np.clip(img, 0, 1))
+                ax.axis("off")
+                if r == 0:
+                    ax.set_title(name, fontsize=7)
+    if res:
+        fig.suptitle(f"held-out frames: Chamfer-L2 {res['chamfer_full']:.2e} m$^2$ (training-mean cloud "
+                     f"{res['chamfer_mean_cloud']:.2e}); {res['novel_views']} unseen cameras: PSNR {res['psnr']:.1f} "
+                     f"dB, SSIM {res['ssim']:.2f} (renders at {res['novel_size']} px)"
+                     + ("\nthe renders are still blurry at this training length; the points carry the geometry"
+                        if res["psnr"] < 20 else ""), fontsize=9)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=80)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
