@@ -52,12 +52,11 @@ import statistics
 import sys
 import time
 import traceback
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 
-T0 = time.perf_counter()
+from benchmarks._timing import T0, compile_all, log, measure  # noqa: E402
 
 # (key, label, detail row (first batch size only, not in the sums), has a backward)
 ROWS = [
@@ -79,10 +78,6 @@ ROWS = [
     ("loss", "losses (CE, distill projection, cosine)", False, True),
     ("optimizer", "optimizer update (AdamW, raveled)", False, False),
 ]
-
-
-def log(*a):
-    print(f"[{time.perf_counter() - T0:7.1f}s]", *a, flush=True)
 
 
 def parse_args(argv=None):
@@ -118,22 +113,6 @@ def parse_args(argv=None):
 # ------------------------------------------------------------------------------------------------ helpers
 
 
-def measure(fn, args, reps: int, max_s: float, min_reps: int = 3) -> tuple[float, int]:
-    """Median ms of ``fn(*args)``, each call to block_until_ready, and the number of calls timed. The caller has
-    run ``fn`` once already (warm-up); the first timed call sets how many fit in ``max_s`` (>= min_reps)."""
-    import jax
-
-    t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    ts = [time.perf_counter() - t]
-    n = max(min_reps, min(reps, int(max_s / max(ts[0], 1e-6))))
-    for _ in range(n - 1):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3, n
-
-
 def measure_step(compiled, state, rest_args, reps: int, max_s: float, min_reps: int = 3):
     """``measure`` for a train step that donates its state: the state is threaded through the calls (one untimed
     warm-up call first). Returns (median ms, calls timed, final state, last loss)."""
@@ -155,27 +134,6 @@ def measure_step(compiled, state, rest_args, reps: int, max_s: float, min_reps: 
         state, m, dt = call(state)
         ts.append(dt)
     return statistics.median(ts) * 1e3, n, state, float(m["loss"])
-
-
-def compile_all(lowered: dict, workers: int, options=None) -> dict:
-    """name -> (compiled or Exception, seconds); the XLA compiles run in a thread pool (they release the GIL), and
-    one that fails there is tried again alone."""
-
-    def one(item):
-        name, low = item
-        t = time.perf_counter()
-        try:
-            return name, (low.compile(options) if options else low.compile()), time.perf_counter() - t
-        except Exception as e:  # reported in the table, the other stages go on
-            return name, e, time.perf_counter() - t
-
-    with ThreadPoolExecutor(max(1, workers)) as ex:
-        out = {name: (c, s) for name, c, s in ex.map(one, lowered.items())}
-    for name, (c, _) in list(out.items()):  # a failure in a thread: try once more alone, in this thread
-        if isinstance(c, Exception) and workers > 1:
-            log(f"  {name}: compile failed in a thread ({type(c).__name__}); retrying serially")
-            out[name] = one((name, lowered[name]))[1:]
-    return out
 
 
 def abstract(tree):

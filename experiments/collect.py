@@ -14,20 +14,22 @@ from __future__ import annotations
 import argparse
 import sys
 
+from experiments._cli import HelpFormatter, TASK_NAMES
 from gem3d_jax.errors import cli
 
 
 @cli
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", required=True, help="a task name, a comma list, 'all' or 'all-pretrain'")
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    p.add_argument("--task", required=True, help=f"a task name ({TASK_NAMES}), a comma list, 'all' or 'all-pretrain'")
     p.add_argument("--episodes", type=int, default=20, help="episodes per task (attempted)")
-    p.add_argument("--views", default="front", choices=["front", "surround8"])
-    p.add_argument("--out", default="data/demos")
-    p.add_argument("--height", type=int, default=64)
-    p.add_argument("--width", type=int, default=64)
+    p.add_argument("--views", default="front", choices=["front", "surround8"],
+                   help="front: the policy camera; surround8: the 8 pretraining cameras + front")
+    p.add_argument("--out", default="data/demos", help="episodes root (<out>/<task>/episode_*.npz)")
+    p.add_argument("--height", type=int, default=64, help="image height, pixels")
+    p.add_argument("--width", type=int, default=64, help="image width, pixels")
     p.add_argument("--batch-size", type=int, default=16, help="scenes simulated in one batched call")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="collection seed (episode i: fold_in(key(seed), i))")
     p.add_argument("--no-seg", action="store_true", help="do not store segmentation")
     args = p.parse_args(argv)
     from gem3d_jax.config import CollectConfig

@@ -21,6 +21,7 @@ import platform
 import sys
 import time
 
+from experiments._cli import HelpFormatter
 from gem3d_jax.errors import ConfigError, cli
 
 RANDOM_KEYFRAMES = 5  # keyframes of a random episode (the negative baseline)
@@ -224,11 +225,11 @@ def write_outputs(out: str, rows: list[dict], base: dict | None, command: str, d
 
 @cli
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     p.add_argument("--tasks", default="all", help="comma list of task names, or 'all' (the six paper tasks)")
     p.add_argument("--episodes", type=int, default=100, help="episodes per task")
     p.add_argument("--batch", type=int, default=16, help="scenes per batched call")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="collection seed")
     p.add_argument("--out", default="results/expert_success", help="output path without extension")
     p.add_argument("--random", type=int, default=0, help="also run this many random-keyframe episodes per task")
     p.add_argument("--no-baseline", action="store_true", help="skip the pick_block timing baseline")

@@ -15,12 +15,13 @@ import json
 import os
 import sys
 
+from experiments._cli import HelpFormatter
 from gem3d_jax.errors import ConfigError, MissingDataError, cli
 
 
 @cli
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     p.add_argument("--checkpoint", required=True, help="policy run directory")
     p.add_argument("--steps", default=None, help="comma list of checkpoint steps (default: every saved one)")
     p.add_argument("--out", default=None, help="write a markdown table here (and the rows as .json beside it)")

@@ -21,13 +21,14 @@ import json
 import os
 import sys
 
+from experiments._cli import HelpFormatter
 from gem3d_jax.errors import ConfigError, cli
 
 HELDOUT_SEED = 1
 
 
 def _parse(argv):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     p.add_argument("--name", default=None, help="run name under runs/learning/ (default: task + distill)")
     p.add_argument("--steps", type=int, default=600, help="training steps")
     p.add_argument("--evals", type=int, default=4, help="checkpoints evaluated (evenly spaced, the last at --steps)")

@@ -11,16 +11,17 @@ import argparse
 import os
 import sys
 
+from experiments._cli import HelpFormatter, TASK_NAMES
 from gem3d_jax.errors import cli
 
 
 @cli
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="docs/tasks")
-    p.add_argument("--size", type=int, default=128)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--tasks", default="all")
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    p.add_argument("--out", default="docs/tasks", help="folder of the PNGs")
+    p.add_argument("--size", type=int, default=128, help="image side, pixels")
+    p.add_argument("--seed", type=int, default=0, help="layout seed")
+    p.add_argument("--tasks", default="all", help=f"comma list of {TASK_NAMES}, or all")
     args = p.parse_args(argv)
     from envs import tasks as task_lib
     from gem3d_jax.config import check_image_size

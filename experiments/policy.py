@@ -17,18 +17,19 @@ import dataclasses
 import os
 import sys
 
+from experiments._cli import HelpFormatter, TASK_NAMES
 from experiments.configs import PRESETS
 from gem3d_jax.errors import cli
 
 
 def parse(argv):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default=None)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    p.add_argument("--task", default=None, help=f"one task ({TASK_NAMES}; None: meat_on_grill)")
     p.add_argument("--tasks", default=None, help="comma list: one multi-task policy")
-    p.add_argument("--preset", default="tiny", choices=PRESETS, help="experiments/configs.py (default: %(default)s)")
-    p.add_argument("--workdir", default=None)
-    p.add_argument("--teacher", default=None, help="pretraining run directory")
-    p.add_argument("--no-eval", action="store_true")
+    p.add_argument("--preset", default="tiny", choices=PRESETS, help="sizes, data and schedule (experiments/configs.py)")
+    p.add_argument("--workdir", default=None, help="run directory (None: the preset's)")
+    p.add_argument("--teacher", default=None, help="pretraining run directory of the teacher (None: the preset's, pretrained first when missing)")
+    p.add_argument("--no-eval", action="store_true", help="skip the closed-loop evaluation after training")
     args, rest = p.parse_known_args(argv)
     from experiments import configs
     from gem3d_jax import config as config_lib

@@ -17,16 +17,18 @@ import json
 import os
 import sys
 
+from experiments._cli import HelpFormatter
 from experiments.configs import PRESETS
 from gem3d_jax.errors import cli
 
 
 def parse(argv):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="tiny", choices=PRESETS, help="experiments/configs.py (default: %(default)s)")
-    p.add_argument("--method", default=None, choices=["gem3d", "manigaussian"])
-    p.add_argument("--workdir", default=None)
-    p.add_argument("--no-eval", action="store_true")
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    p.add_argument("--preset", default="tiny", choices=PRESETS, help="sizes, data and schedule (experiments/configs.py)")
+    p.add_argument("--method", default=None, choices=["gem3d", "manigaussian"],
+                   help="GEM3D or the ManiGaussian-style baseline (None: the preset's, GEM3D)")
+    p.add_argument("--workdir", default=None, help="run directory (None: the preset's, runs/pretrain_<preset>)")
+    p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation and its picture")
     args, rest = p.parse_known_args(argv)
     from experiments import configs
     from gem3d_jax import config as config_lib

@@ -12,7 +12,7 @@ submodule such as ``gem3d_jax.geometry.bounds`` does not import jax.
 
 from __future__ import annotations
 
-import importlib
+from gem3d_jax._lazy import lazy_exports
 
 _EXPORTS: dict[str, tuple[str, ...]] = {
     "bounds": ("Bounds", "BoundsLike", "bounds_array", "flat_bounds"),
@@ -32,19 +32,5 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
               "unflatten_voxel_index", "voxel_centers", "voxel_coords", "voxel_index_to_world", "voxel_size",
               "world_to_normalized"),
 }
-_MODULE_OF = {name: mod for mod, names in _EXPORTS.items() for name in names}
 
-__all__ = sorted(_MODULE_OF)
-
-
-def __getattr__(name: str):
-    mod = _MODULE_OF.get(name)
-    if mod is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_MODULE_OF))
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, globals())

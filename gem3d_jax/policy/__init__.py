@@ -11,7 +11,7 @@ re-exported lazily (each module is imported on first use), so that ``gem3d_jax.p
 
 from __future__ import annotations
 
-import importlib
+from gem3d_jax._lazy import lazy_exports
 
 _EXPORTS: dict[str, tuple[str, ...]] = {
     "agent_core": ("OBS_KEYS", "act", "make_act_fn"),
@@ -24,19 +24,5 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     "train_step": ("BATCH_KEYS", "augment_batch", "check_teacher_config", "compute_loss", "init_train_state",
                    "make_optimizer", "make_train_step", "validate_batch"),
 }
-_MODULE_OF = {name: mod for mod, names in _EXPORTS.items() for name in names}
 
-__all__ = sorted(_MODULE_OF)
-
-
-def __getattr__(name: str):
-    mod = _MODULE_OF.get(name)
-    if mod is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_MODULE_OF))
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, globals())

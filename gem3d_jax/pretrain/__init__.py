@@ -8,7 +8,7 @@ lazily (each module is imported on first use), so that ``gem3d_jax.pretrain.conf
 
 from __future__ import annotations
 
-import importlib
+from gem3d_jax._lazy import lazy_exports
 
 _EXPORTS: dict[str, tuple[str, ...]] = {
     "baseline": ("BaselineConfig", "ManiGaussianBaseline", "baseline_loss", "pick_one_view"),
@@ -19,19 +19,5 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
                "supervision_view_mask", "validate_batch", "vmap_render"),
     "model": ("GEM3D", "Extractor3D", "GaussianHead", "PointDecoder", "SeedGenerator", "trainable_filter"),
 }
-_MODULE_OF = {name: mod for mod, names in _EXPORTS.items() for name in names}
 
-__all__ = sorted(_MODULE_OF)
-
-
-def __getattr__(name: str):
-    mod = _MODULE_OF.get(name)
-    if mod is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_MODULE_OF))
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, globals())
