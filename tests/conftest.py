@@ -3,10 +3,16 @@
 
 ``GEM3D_TEST_ARTIFACTS=/some/dir`` keeps the artefacts across pytest runs (local iteration); by default they
 live in pytest's temporary directory and are rebuilt once per session.
+
+Under pytest-xdist (the README's test command runs two workers) the artefacts are built once for all workers, in a
+directory they share, under a file lock; ``pytest_collection_modifyitems`` orders and groups the tests so that one
+worker builds while the other runs the tests that need no artefacts.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -25,12 +31,69 @@ PRETRAIN_TASK = "meat_off_grill"
 POLICY_TASK = "meat_on_grill"
 
 
+# One short module that needs the artefacts goes first: the worker that takes it builds them, while the other worker
+# runs the modules that need none; the other artefact modules go last, to whichever worker is free (the lock makes a
+# worker wait while the build is still running). Measured on 2 cores (warm cache): 9.3-9.8 min with all artefact
+# tests in one unit, against this order's figure in README.md.
+TINY_FIRST = ("test_pipeline.py",)
+
+
+def pytest_configure(config):
+    # keep the order below: by default xdist hands out the modules with the most tests first
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(config, items):
+    """Order and group the tests for pytest-xdist's ``--dist loadgroup`` (README's test command).
+
+    Units of work: one per module (its module-scoped fixtures run once). Order: ``TINY_FIRST``, the modules that do
+    not use the artefacts, then the other modules that do.
+    """
+    def module(item):
+        return os.path.basename(str(item.fspath))
+
+    needs_tiny = {module(i) for i in items if "tiny" in getattr(i, "fixturenames", ())}
+
+    def rank(item):
+        m = module(item)
+        return (0 if m in TINY_FIRST else 2) if m in needs_tiny else 1
+
+    items.sort(key=rank)  # stable: the collection order within each rank
+    if config.pluginmanager.hasplugin("xdist"):
+        for item in items:
+            item.add_marker(pytest.mark.xdist_group(module(item)))
+
+
+@contextlib.contextmanager
+def _locked(path: str):
+    with open(path, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 @pytest.fixture(scope="session")
 def tiny(tmp_path_factory):
     """Collect, pretrain and train once per session via the real CLIs (in-process); returns the paths."""
     keep = os.environ.get("GEM3D_TEST_ARTIFACTS")
-    root = keep or str(tmp_path_factory.mktemp("tiny"))
+    if keep:
+        root = keep
+    elif os.environ.get("PYTEST_XDIST_WORKER"):
+        # the directory every worker's basetemp lives in: one build for the whole run
+        root = str(tmp_path_factory.getbasetemp().parent / "tiny")
+    else:
+        root = str(tmp_path_factory.mktemp("tiny"))
     os.makedirs(root, exist_ok=True)
+    with _locked(root + ".lock"):
+        paths = _build_tiny(root)
+    os.environ["GEM3D_TINY_ARTIFACTS"] = root  # notebooks read it
+    return paths
+
+
+def _build_tiny(root: str) -> dict:
     paths = {
         "root": root,
         "pretrain_data": os.path.join(root, "data", "surround8"),
@@ -50,5 +113,4 @@ def tiny(tmp_path_factory):
             "--task", POLICY_TASK, "--workdir", paths["policy"], "--teacher", paths["teacher"],
             "--data.root", paths["policy_data"],
         ])
-    os.environ["GEM3D_TINY_ARTIFACTS"] = root  # notebooks read it
     return paths
