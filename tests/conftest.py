@@ -11,6 +11,7 @@ worker builds while the other runs the tests that need no artefacts.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import fcntl
 import os
@@ -63,6 +64,24 @@ def pytest_collection_modifyitems(config, items):
     if config.pluginmanager.hasplugin("xdist"):
         for item in items:
             item.add_marker(pytest.mark.xdist_group(module(item)))
+
+
+_SECONDS_PER_FILE: collections.Counter = collections.Counter()
+
+
+def pytest_runtest_logreport(report):
+    # setup + call + teardown of every test, summed per file (on xdist's controller: over both workers)
+    _SECONDS_PER_FILE[report.nodeid.split("::")[0]] += report.duration
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Seconds per test file (the session artefacts' build counts in the file whose test first asked for them)."""
+    if not _SECONDS_PER_FILE:
+        return
+    terminalreporter.section("seconds per test file")
+    for path, s in _SECONDS_PER_FILE.most_common():
+        terminalreporter.write_line(f"{s:8.1f}  {path}")
+    terminalreporter.write_line(f"{sum(_SECONDS_PER_FILE.values()):8.1f}  in all (summed over the workers)")
 
 
 @contextlib.contextmanager
