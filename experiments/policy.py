@@ -69,8 +69,9 @@ def main(argv=None) -> int:
         l = summary["last"]
         nan = float("nan")
         print(f"trained {summary['done']} steps (to step {summary['steps']}) on {summary['transitions']} transitions "
-              f"in {summary['wall_s']:.1f} s; loss {l['loss']:.3f}, translation acc (+-1 voxel) "
-              f"{l.get('acc_trans_1vox', nan):.2f}, rotation acc (+-1 bin) {l.get('acc_rot', nan):.2f}; "
+              f"in {summary['wall_s']:.1f} s; on its last batch of {run.train.batch_size}: loss {l['loss']:.3f}, "
+              f"translation within 1 voxel {l.get('acc_trans_1vox', nan):.2f}, rotation within 1 bin "
+              f"{l.get('acc_rot', nan):.2f} (one batch's fit, not closed-loop success); "
               f"workdir {run.workdir}", flush=True)
     if not args.no_eval and run.eval.episodes > 0:
         from experiments.evaluate import evaluate_checkpoint
