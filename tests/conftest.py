@@ -34,8 +34,9 @@ POLICY_TASK = "meat_on_grill"
 
 # One short module that needs the artefacts goes first: the worker that takes it builds them, while the other worker
 # runs the modules that need none; the other artefact modules go last, to whichever worker is free (the lock makes a
-# worker wait while the build is still running). Measured on 2 cores (warm cache): 9.3-9.8 min with all artefact
-# tests in one unit, against this order's figure in README.md.
+# worker wait while the build is still running). Measured on 2 cores, warm cache: all artefact tests in one unit
+# 560 s (the other worker idle at the end); xdist's default order (largest module first) 665 s, the second worker
+# waiting 286 s on the lock. With this order on a clean clone, cold cache, both workers stay busy to the end.
 TINY_FIRST = ("test_pipeline.py",)
 
 
