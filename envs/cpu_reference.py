@@ -75,3 +75,28 @@ def hold(env, d: mujoco.MjData, frames: int) -> None:
     f = 1.0 if d.ctrl[0] > 0.5 * scene_lib.FINGER_TRAVEL else 0.0
     for _ in range(frames):
         step(env, d, d.mocap_pos[0].copy(), d.mocap_quat[0].copy(), f)
+
+
+def state_of(env, d: mujoco.MjData, like):
+    """The ``envs.world.State`` of a CPU MjData, for the task's (MJX-side) success checks.
+
+    like: the State the CPU episode started from (one scene, e.g. ``env.reset(key, v)``); its key, variation and
+    info are kept. The MjData (contacts included) goes through ``mjx.put_data``; ``frame`` counts the control frames
+    run on CPU (> 0, so contacts count: ``TabletopEnv.in_contact`` ignores frame 0)."""
+    from mujoco import mjx
+
+    data = mjx.put_data(env.mj_model, d, impl="jax")
+    frames = max(1, int(round(d.time / env.config.ctrl_dt)))
+    return like.replace(data=data, frame=np.asarray(frames, np.int32))
+
+
+def run_keyframes(env, state0, kfs, hold_s: float = 1.0):
+    """Run (K,)-stacked keyframes from a one-scene reset State on CPU MuJoCo, then hold ``hold_s`` seconds;
+    returns the final State (``state_of``). The CPU route to a task's success: no MJX compile."""
+    d = make_data(env, np.asarray(state0.data.qpos, np.float64))
+    pos, quat, grip = np.asarray(kfs.pos), np.asarray(kfs.quat), np.asarray(kfs.gripper_open)
+    for k in range(pos.shape[0]):
+        execute(env, d, pos[k], quat[k], bool(grip[k]))
+    if hold_s > 0:
+        hold(env, d, int(round(hold_s / env.config.ctrl_dt)))
+    return state_of(env, d, state0)

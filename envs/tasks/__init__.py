@@ -33,6 +33,13 @@ _CLASSES: dict[str, tuple[str, str]] = {
     "meat_on_grill": ("envs.tasks.grill", "MeatOnGrill"),
     "turn_tap": ("envs.tasks.tap", "TurnTap"),
     "phone_on_base": ("envs.tasks.phone", "PhoneOnBase"),
+    # part 2 of the task suite (the rest of the paper's Table 1)
+    "open_drawer": ("envs.tasks.drawer", "OpenDrawer"),
+    "water_plants": ("envs.tasks.plants", "WaterPlants"),
+    "put_money_in_safe": ("envs.tasks.safe", "PutMoneyInSafe"),
+    "take_money_out_safe": ("envs.tasks.safe", "TakeMoneyOutSafe"),
+    "place_wine_at_rack_location": ("envs.tasks.wine", "PlaceWine"),
+    "stack_blocks": ("envs.tasks.blocks", "StackBlocks"),
     "pick_block": ("envs.tasks.pick_block", "PickBlock"),
 }
 LOADABLE: tuple[str, ...] = tuple(_CLASSES)
