@@ -71,7 +71,7 @@ def policy_model(name: str, **overrides) -> PolicyConfig:
     dropout), ``"default"`` (one GPU: D = 48, p = 4 -> 1728 tokens, 256 latents x 256, depth 4) or ``"paper"`` (D =
     100, p = 5 -> 8000 tokens + 77 language, 2048 latents x 512, depth 6, 8 x 64 heads)."""
     base = {
-        "test": dict(D=16, patch=4, voxel_dim=16, max_lang_len=8, num_latents=32, latent_dim=64, depth=1,
+        "test": dict(D=16, patch=4, voxel_dim=16, max_lang_len=16, num_latents=32, latent_dim=64, depth=1,
                      latent_heads=2, latent_dim_head=32, cross_dim_head=32, final_dim=16, head_hidden=64,
                      input_dropout=0.0, attn_dropout=0.0, total_steps=100),
         "default": dict(total_steps=3000),

@@ -10,6 +10,7 @@ teacher.json beside them; the loop (resume, metrics.jsonl, progress bar, NaN gua
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import time
 
@@ -35,8 +36,17 @@ def make_tokenizer(cfg) -> Tokenizer:
 
 
 def prepare_config(run):
-    """The run with the policy's vocabulary size set from the instruction tokenizer (done before any check)."""
-    tok = make_tokenizer(run.policy)
+    """The run with the policy's vocabulary size set from the instruction tokenizer (done before any check).
+
+    The vocabulary is fixed when a run starts: a run directory that already holds ``tokenizer.json`` keeps it (a
+    run started before tasks were added to the registry resumes with its own vocabulary and model shapes);
+    otherwise it is built from every registered task's instructions (``envs.all_instructions``)."""
+    path = os.path.join(run.workdir, "tokenizer.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            tok = Tokenizer.from_dict(json.load(f))
+    else:
+        tok = make_tokenizer(run.policy)
     if run.policy.vocab_size != tok.vocab_size:
         run = dataclasses.replace(run, policy=run.policy.replace(vocab_size=tok.vocab_size))
     return run, tok
