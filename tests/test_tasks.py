@@ -1,15 +1,17 @@
 """The paper's six tasks (envs/tasks): registry, scenes, success checks, negative tests and scripted experts.
 
-CPU budget: physics is compiled once per *scene* (``execute`` of the scene's first task; both tasks of a scene
-build the identical MJCF and State pytree, so one compiled executable runs both), at one batch size. Every
-physics test of a task reads one batched rollout of ``ROWS`` scenes, computed once per module:
+CPU budget: every physics test of a task reads one batched rollout of ``ROWS`` scenes, computed once per module:
   rows 0..5   the task's expert on its own variation (variations spread: i % num_variations)
   row  6      the expert of another variation (the wrong jar / meat / tap; for phone_on_base, its own)
   row  7      the expert with the release replaced by a hold (the object stays grasped in the target region);
               for turn_tap (a joint condition) another random sequence
   rows 8..9   random keyframe sequences (uniform poses in SCENE_BOUNDS, random gripper)
-ROWS = 10 is the tiny pretraining collection's batch (conftest): the grill's ``execute`` compiled there is reused.
-``step`` is traced with ``jax.eval_shape`` (its values are exercised inside ``execute``).
+Physics runs in MJX for the grill scene (``MJX_SCENES``: its ``execute``, at ROWS = 10 scenes, is the tiny
+pretraining collection's program, compiled by conftest anyway; both tasks of the scene share it) and on CPU MuJoCo
+(``envs.cpu_reference``: the same controller, no compile) for the other scenes. Compiling ``execute`` for every
+scene cost ~1 minute each on CI's two cores; the experts' success in MJX over 100 episodes per task is measured by
+``experiments.expert_success`` (results/expert_success.md). Resets, experts and success checks are the MJX-side
+functions in every case (CPU states go through ``mjx.put_data``). ``step`` is traced with ``jax.eval_shape``.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs import cameras, rollout, scene, tasks, workspace
+from envs import cameras, cpu_reference, rollout, scene, tasks, workspace
 from envs.tasks.base import TaskEnv
 from envs.tasks.expert import random_keyframes
 from envs.tasks.layout import COLOUR_NAMES, COLOUR_RGB, SPAWN_HALF
@@ -32,6 +34,7 @@ N_EXPERT = 6
 ROW_WRONG, ROW_HOLD = 6, 7
 ROWS = 10
 RANDOM_KFS = 4  # random keyframes per random row (the rest of the K slots repeat the last one)
+MJX_SCENES = ("grill",)  # scenes whose rollouts run in MJX; the others run on CPU MuJoCo (module docstring)
 
 
 # ---------------------------------------------------------------------------------------------- registry
@@ -117,7 +120,6 @@ def _rollout(name: str) -> dict:
         return _RESULTS[name]
     env = tasks.load(name)
     scene_env = tasks.load(tasks.TASK_SCENES[tasks.scene_of(name)][0])
-    ex = rollout.compiled(scene_env, "execute")  # shared by both tasks of the scene
     V, K = env.num_variations, env.num_expert_keyframes
     rows = np.arange(ROWS)
     var = np.where(rows < N_EXPERT, rows % V, rows % V).astype(np.int32)
@@ -141,16 +143,24 @@ def _rollout(name: str) -> dict:
         return jax.tree.map(lambda a: a[r], kfs)
 
     run = jax.tree.map(lambda *a: jnp.stack(a), *[pick(r) for r in rows])
-    s = s0
-    for k in range(K):
-        s, dense = ex(s, jax.tree.map(lambda a: a[:, k], run))
+    if tasks.scene_of(name) in MJX_SCENES:
+        ex = rollout.compiled(scene_env, "execute")  # shared by both tasks of the scene
+        s = s0
+        for k in range(K):
+            s, dense = ex(s, jax.tree.map(lambda a: a[:, k], run))
+        traj = np.asarray(dense.qpos)
+    else:  # CPU MuJoCo, one scene at a time; the final states stacked back into a batch
+        one = lambda tree, r: jax.tree.map(lambda a: a[r], tree)  # noqa: E731
+        finals = [cpu_reference.run_keyframes(env, one(s0, r), one(run, r), hold_s=0.0) for r in rows]
+        s = jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *finals)
+        traj = np.asarray(s.data.qpos)
     succ = rollout.compiled(env, "success")
     region = jax.jit(jax.vmap(env.in_target_region))
     out = dict(
         env=env, scene_env=scene_env, s0=s0, s1=s, var=var, expert=expert_np,
         success=np.asarray(succ(s)), region=np.asarray(region(s)),
         success0=np.asarray(succ(s0)), region0=np.asarray(region(s0)),
-        finite=bool(np.all(np.isfinite(np.asarray(s.data.qpos))) and np.all(np.isfinite(np.asarray(dense.qpos)))),
+        finite=bool(np.all(np.isfinite(np.asarray(s.data.qpos))) and np.all(np.isfinite(traj))),
     )
     _RESULTS[name] = out
     return out
