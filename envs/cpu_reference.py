@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import math
 
+import jax
 import mujoco
 import numpy as np
 
 from envs import scene as scene_lib
+from envs import world
 
 
 def _rotation_between(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
@@ -92,11 +94,17 @@ def state_of(env, d: mujoco.MjData, like):
 
 def run_keyframes(env, state0, kfs, hold_s: float = 1.0):
     """Run (K,)-stacked keyframes from a one-scene reset State on CPU MuJoCo, then hold ``hold_s`` seconds;
-    returns the final State (``state_of``). The CPU route to a task's success: no MJX compile."""
+    returns the final State (``state_of``). The CPU route to a task's success: no MJX compile. A task's
+    ``after_keyframe`` record runs after every keyframe, as in ``TabletopEnv.execute``."""
     d = make_data(env, np.asarray(state0.data.qpos, np.float64))
     pos, quat, grip = np.asarray(kfs.pos), np.asarray(kfs.quat), np.asarray(kfs.gripper_open)
+    st = state0
+    hooked = type(env).after_keyframe is not world.TabletopEnv.after_keyframe
+    hook = jax.jit(env.after_keyframe) if hooked else None  # one small compile, not op-by-op dispatch
     for k in range(pos.shape[0]):
         execute(env, d, pos[k], quat[k], bool(grip[k]))
+        if hooked:  # the task's record of the settled state, as ``TabletopEnv.execute`` does in MJX
+            st = hook(state_of(env, d, st))
     if hold_s > 0:
         hold(env, d, int(round(hold_s / env.config.ctrl_dt)))
-    return state_of(env, d, state0)
+    return state_of(env, d, st)

@@ -316,7 +316,13 @@ class TabletopEnv:
             return st, rec
 
         state, dense = jax.lax.scan(frame, state, jnp.arange(cfg.frames_per_keyframe))
-        return state, dense
+        return self.after_keyframe(state), dense
+
+    def after_keyframe(self, state: State) -> State:
+        """Called on the settled state at the end of every ``execute`` (and by the CPU reference after every keyframe):
+        where a task records what happened during the episode in ``state.info`` (e.g. water_plants: whether the can
+        poured). Default: the state unchanged."""
+        return state
 
     def hold(self, state: State, frames: int) -> State:
         """Keep the current mocap target and finger command for ``frames`` control frames."""
