@@ -1,7 +1,8 @@
-"""Expert success of the paper's six tasks over seeded episodes spread over all variations.
+"""Expert success of the paper's twelve tasks over seeded episodes spread over all variations.
 
-    python -m experiments.expert_success                         # 100 episodes per task, all six tasks
+    python -m experiments.expert_success                         # 100 episodes per task, all twelve tasks
     python -m experiments.expert_success --tasks turn_tap --episodes 20 --out /tmp/es
+    python -m experiments.expert_success --tasks open_drawer --episodes 32 --oracle-d 32   # + the oracle agent
 
 Episode i of a task has variation i % num_variations and env key fold_in(fold_in(key(seed), task index), i).
 Physics is compiled once per *scene* (both tasks of a scene run the same ``execute`` program: their MJCF is
@@ -35,9 +36,13 @@ def _device_line() -> str:
     return f"{d.platform} ({kind}), {os.cpu_count()} CPU cores, jax {jax.__version__}, {platform.node()}"
 
 
-def run_scene(names, episodes: int, batch: int, seed: int, random_episodes: int = 0, log=print) -> list[dict]:
+def run_scene(names, episodes: int, batch: int, seed: int, random_episodes: int = 0, log=print,
+              oracle_d: int = 0) -> list[dict]:
     """Run the experts of the tasks ``names`` (one scene) and return one result row per task; with
-    ``random_episodes`` > 0 also that many episodes of RANDOM_KEYFRAMES random keyframes per task."""
+    ``random_episodes`` > 0 also that many episodes of RANDOM_KEYFRAMES random keyframes per task; with
+    ``oracle_d`` > 0 also the oracle agent on the same episodes: the expert's keyframes quantised into the policy's
+    action labels at D = ``oracle_d`` (voxel centres, 5-degree bins; ``gem3d_jax.policy.agent.OracleAgent``) and
+    executed by the same controller (it acts from the state, so nothing is rendered)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -60,6 +65,12 @@ def run_scene(names, episodes: int, batch: int, seed: int, random_episodes: int 
         V = env.num_variations
         n_batches = -(-episodes // batch)
         succ = np.zeros(n_batches * batch, bool)
+        orc = np.zeros(n_batches * batch, bool)
+        if oracle_d > 0:
+            from envs import workspace
+            from gem3d_jax.policy.agent import OracleAgent
+
+            quantise = OracleAgent(env, workspace.bounds_array(), oracle_d)._quantise
         var_all = np.arange(n_batches * batch) % V
         run_s = 0.0
         steps = 0
@@ -68,6 +79,7 @@ def run_scene(names, episodes: int, batch: int, seed: int, random_episodes: int 
             keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(ids))
             s = reset(keys, jnp.asarray(var_all[ids], jnp.int32))
             kfs = kf_fn(s)
+            s_reset = s
             K = kfs.pos.shape[1]
             for k in range(K):
                 a = jax.tree.map(lambda x: x[:, k], kfs)
@@ -81,7 +93,12 @@ def run_scene(names, episodes: int, batch: int, seed: int, random_episodes: int 
                 run_s += time.perf_counter() - t0
                 steps += batch * steps_per_kf
             succ[ids] = np.asarray(succ_fn(s))
-        succ, var_all = succ[:episodes], var_all[:episodes]
+            if oracle_d > 0:
+                q, so = quantise(kfs), s_reset
+                for k in range(K):
+                    so, _ = ex(so, jax.tree.map(lambda x: x[:, k], q))
+                orc[ids] = np.asarray(succ_fn(so))
+        succ, var_all, orc = succ[:episodes], var_all[:episodes], orc[:episodes]
         rnd_ok = rnd_n = 0
         if random_episodes > 0:
             rkey = jax.random.fold_in(base, 10**6)
@@ -110,11 +127,14 @@ def run_scene(names, episodes: int, batch: int, seed: int, random_episodes: int 
             batch=batch,
             random_episodes=rnd_n,
             random_successes=rnd_ok,
+            oracle_d=int(oracle_d),
+            oracle_successes=int(orc.sum()) if oracle_d > 0 else -1,
         )
         log(f"{env.name}: {row['successes']}/{episodes} ({100 * row['rate']:.1f}%), worst variation "
             f"{100 * row['worst_variation']:.0f}%, execute compile {row['compile_s']} s, "
             f"{row['scene_steps_per_s']:.0f} scene-steps/s at batch {batch}"
-            + (f"; random keyframes {rnd_ok}/{rnd_n}" if rnd_n else ""))
+            + (f"; random keyframes {rnd_ok}/{rnd_n}" if rnd_n else "")
+            + (f"; oracle (D = {oracle_d}) {int(orc.sum())}/{episodes}" if oracle_d > 0 else ""))
         rows.append(row)
     return rows
 
@@ -175,6 +195,7 @@ def write_outputs(out: str, rows: list[dict], base: dict | None, command: str, d
     plt.close(fig)
     os.replace(out + ".png.tmp.png", out + ".png")
 
+    oracle = any(r.get("oracle_d", 0) > 0 for r in rows)
     lines = [
         "# Expert success",
         "",
@@ -185,10 +206,14 @@ def write_outputs(out: str, rows: list[dict], base: dict | None, command: str, d
         "- episode i of a task: variation i % num_variations, key fold_in(fold_in(key(seed), task index), i)",
         f"- random keyframes: episodes of {RANDOM_KEYFRAMES} random keyframes (envs.tasks.expert.random_keyframes), "
         "the negative baseline",
+    ] + ([
+        "- oracle agent: the same episodes with the expert's keyframes quantised into the policy's action labels "
+        "(voxel centres at D, 5-degree bins) and executed by the same controller",
+    ] if oracle else []) + [
         "",
         "| task | scene | success | rate | worst variation | per variation | keyframes | execute compile (s) "
-        "| scene-steps/s | random keyframes |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| scene-steps/s | random keyframes |" + (" oracle agent |" if oracle else ""),
+        "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if oracle else ""),
     ]
     for r in rows:
         pv = r["per_variation"]
@@ -198,6 +223,7 @@ def write_outputs(out: str, rows: list[dict], base: dict | None, command: str, d
             f"{100 * r['worst_variation']:.0f} % | {pv} | {r['keyframes']} | {r['compile_s']} | "
             f"{r['scene_steps_per_s']:.0f} | "
             + (f"{r['random_successes']}/{r['random_episodes']} |" if r["random_episodes"] else "- |")
+            + (f" {r['oracle_successes']}/{r['episodes']} (D = {r['oracle_d']}) |" if oracle else "")
         )
     if base is not None:
         lines += [
@@ -226,17 +252,19 @@ def write_outputs(out: str, rows: list[dict], base: dict | None, command: str, d
 @cli
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
-    p.add_argument("--tasks", default="all", help="comma list of task names, or 'all' (the six paper tasks)")
+    p.add_argument("--tasks", default="all", help="comma list of task names, or 'all' (the twelve paper tasks)")
     p.add_argument("--episodes", type=int, default=100, help="episodes per task")
     p.add_argument("--batch", type=int, default=16, help="scenes per batched call")
     p.add_argument("--seed", type=int, default=0, help="collection seed")
     p.add_argument("--out", default="results/expert_success", help="output path without extension")
     p.add_argument("--random", type=int, default=0, help="also run this many random-keyframe episodes per task")
+    p.add_argument("--oracle-d", type=int, default=0,
+                   help="also run the oracle agent (expert keyframes through the policy's labels) at this D; 0: off")
     p.add_argument("--no-baseline", action="store_true", help="skip the pick_block timing baseline")
     p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
     args = p.parse_args(argv)
     for flag, v, lo in (("--episodes", args.episodes, 1), ("--batch", args.batch, 1), ("--random", args.random, 0),
-                        ("--seed", args.seed, 0)):
+                        ("--seed", args.seed, 0), ("--oracle-d", args.oracle_d, 0)):
         if v < lo:
             raise ConfigError(flag, v, f"must be an int >= {lo}")
 
@@ -253,10 +281,10 @@ def main(argv=None) -> int:
     for scene, scene_tasks in tasks.TASK_SCENES.items():
         sel = [n for n in scene_tasks if n in names]
         if sel:
-            rows += run_scene(sel, args.episodes, args.batch, args.seed, args.random)
+            rows += run_scene(sel, args.episodes, args.batch, args.seed, args.random, oracle_d=args.oracle_d)
     for n in names:
         if n not in tasks.ALL_TASKS:
-            rows += run_scene([n], args.episodes, args.batch, args.seed, args.random)
+            rows += run_scene([n], args.episodes, args.batch, args.seed, args.random, oracle_d=args.oracle_d)
     command = "python -m experiments.expert_success " + " ".join(argv if argv is not None else sys.argv[1:])
     write_outputs(args.out, rows, base, command.strip(), _device_line(), time.perf_counter() - t_start)
     print(f"wrote {args.out}.md, .csv, .png")

@@ -81,6 +81,19 @@ def test_quat_multiply_conjugate_rotate():
     np.testing.assert_allclose(ang, (r1.inv() * r2).magnitude(), atol=1e-4)
 
 
+def test_axis_angle_quat_matches_scipy_rotvec():
+    from gem3d_jax.geometry.quaternion import axis_angle_quat
+
+    rng = np.random.default_rng(3)
+    axis = rng.normal(size=(16, 3))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    angle = rng.uniform(-np.pi, np.pi, 16)
+    got = np.asarray(axis_angle_quat(axis.astype(np.float32), angle.astype(np.float32)))
+    _same_rot(got, _wxyz(Rotation.from_rotvec(axis * angle[:, None])))
+    with pytest.raises(ValueError, match="axis"):
+        axis_angle_quat(np.ones(2), 0.1)
+
+
 def test_euler_xyz_matches_scipy_extrinsic():
     q = _wxyz(R_RAND).astype(np.float32)
     ref_deg = R_RAND.as_euler("xyz", degrees=True)

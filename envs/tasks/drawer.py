@@ -167,7 +167,7 @@ class DrawerScene(TaskEnv):
         return state.data.qpos[self.drawer_qpos]
 
 
-def handle_grasp_quat(n_xy: jax.Array) -> jax.Array:
+def handle_approach_orientation(n_xy: jax.Array) -> jax.Array:
     """(4,) wxyz gripper orientation for a horizontal approach along -n (n (2,) the unit drawer axis in the table
     plane) with the opening axis (TCP y) along world +z: TCP z = -n, TCP x = TCP y x TCP z."""
     z = jnp.array([-n_xy[0], -n_xy[1], 0.0])
@@ -204,7 +204,7 @@ class OpenDrawer(DrawerScene):
         yaw = state.data.qpos[self.cabinet_yaw_qpos]
         n_xy = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
         n = jnp.concatenate([n_xy, jnp.zeros(1)])
-        q = handle_grasp_quat(n_xy)
+        q = handle_approach_orientation(n_xy)
         pre = bar + APPROACH * n
         pulled = bar + PULL * n
         rows = [

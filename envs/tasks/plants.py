@@ -55,7 +55,7 @@ from envs.tasks.grasp import fold_yaw
 from envs.tasks.layout import sample_separated, tilt_cos
 from envs.tasks.mjcf import GRIP_CONTACT, planar_fixture_joints
 from envs.world import KeyframeAction, State
-from gem3d_jax.geometry.quaternion import quat_multiply, quat_yaw, top_down_quat
+from gem3d_jax.geometry.quaternion import axis_angle_quat, quat_multiply, quat_yaw, top_down_quat
 
 # pot (fixture)
 POT_R = 0.05  # visual radius (m)
@@ -91,12 +91,6 @@ def _tilted_offset(p: np.ndarray, angle: float) -> np.ndarray:
 
 # The spout tip relative to the TCP (can frame, heading-aligned) once the held can is tilted by POUR_TILT.
 TIP_FROM_TCP = _tilted_offset(SPOUT_TIP - np.array([0.0, 0.0, GRASP_DZ]), POUR_TILT)
-
-
-def axis_angle_quat(axis: jax.Array, angle: jax.Array) -> jax.Array:
-    """(4,) wxyz quaternion of a rotation by ``angle`` (rad) about the unit ``axis`` (3,)."""
-    h = 0.5 * angle
-    return jnp.concatenate([jnp.cos(h)[None], jnp.sin(h) * axis])
 
 
 def _capsule_pose(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:

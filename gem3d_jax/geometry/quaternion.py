@@ -29,6 +29,7 @@ __all__ = [
     "mat_to_quat",
     "quat_rotate",
     "quat_slerp",
+    "axis_angle_quat",
     "quat_angle_between",
     "euler_xyz_to_quat",
     "quat_to_euler_xyz",
@@ -163,6 +164,14 @@ def quat_slerp(q0: jax.Array, q1: jax.Array, t) -> jax.Array:
     w1 = jnp.where(small, t, jnp.sin(t * theta) / jnp.where(small, 1.0, s))
     q = w0 * q0 + w1 * q1
     return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def axis_angle_quat(axis: jax.Array, angle) -> jax.Array:
+    """(..., 4) wxyz unit quaternion of a rotation by ``angle`` (rad, (...)) about the unit ``axis`` (..., 3)."""
+    axis = _f(axis)
+    _check_last(axis, 3, "axis")
+    h = 0.5 * jnp.asarray(angle, axis.dtype)
+    return jnp.concatenate([jnp.cos(h)[..., None], jnp.sin(h)[..., None] * axis], -1)
 
 
 def quat_angle_between(q0: jax.Array, q1: jax.Array) -> jax.Array:
