@@ -22,7 +22,7 @@ def load(name: str, config=None):
 
 
 def __getattr__(attr):
-    if attr in ("ALL_TASKS", "TASK_SCENES", "PRETRAIN_TASKS", "all_instructions"):
+    if attr in ("ALL_TASKS", "VIEWSHIFT_TASKS", "PART2_TASKS", "TASK_SCENES", "PRETRAIN_TASKS", "all_instructions"):
         from envs import tasks
 
         return getattr(tasks, attr)

@@ -39,9 +39,17 @@ MJX_SCENES = ("grill",)  # scenes whose rollouts run in MJX; the others run on C
 
 # ---------------------------------------------------------------------------------------------- registry
 def test_registry_names_and_scenes():
-    assert tasks.ALL_TASKS == ("close_jar", "open_jar", "meat_off_grill", "meat_on_grill", "turn_tap", "phone_on_base")
-    assert set(sum(tasks.TASK_SCENES.values(), ())) == set(tasks.ALL_TASKS)
-    assert tasks.PRETRAIN_TASKS == ("close_jar", "meat_off_grill", "turn_tap", "phone_on_base")
+    six = ("close_jar", "open_jar", "meat_off_grill", "meat_on_grill", "turn_tap", "phone_on_base")
+    assert tasks.VIEWSHIFT_TASKS == six
+    assert tasks.ALL_TASKS == six + ("open_drawer", "water_plants", "put_money_in_safe", "take_money_out_safe",
+                                     "place_wine_at_rack_location", "stack_blocks")
+    assert len(tasks.TASK_SCENES) == 9  # the paper's nine scenes
+    assert sorted(sum(tasks.TASK_SCENES.values(), ())) == sorted(tasks.ALL_TASKS)
+    # pretraining: one task per scene; open_jar, meat_on_grill and take_money_out_safe stay unseen (paper App. B)
+    assert len(tasks.PRETRAIN_TASKS) == 9 and {tasks.scene_of(t) for t in tasks.PRETRAIN_TASKS} == set(tasks.TASK_SCENES)
+    assert not {"open_jar", "meat_on_grill", "take_money_out_safe"} & set(tasks.PRETRAIN_TASKS)
+    for n in tasks.ALL_TASKS:
+        assert tasks.task_class(n).name == n and tasks.task_class(n).scene_name == tasks.scene_of(n)
     assert "pick_block" not in tasks.ALL_TASKS
     with pytest.raises(KeyError) as e:
         tasks.load("close_jars")
@@ -49,7 +57,7 @@ def test_registry_names_and_scenes():
         assert n in str(e.value)
     import envs
 
-    assert envs.ALL_TASKS == tasks.ALL_TASKS
+    assert envs.ALL_TASKS == tasks.ALL_TASKS and envs.VIEWSHIFT_TASKS == six
     with pytest.raises(KeyError):
         envs.load("nope")
 
@@ -62,7 +70,9 @@ def test_registry_caches_instances_and_pick_block_loads():
 
 
 def test_instructions_and_variations():
-    counts = dict(close_jar=20, open_jar=20, meat_off_grill=2, meat_on_grill=2, turn_tap=2, phone_on_base=1)
+    counts = dict(close_jar=20, open_jar=20, meat_off_grill=2, meat_on_grill=2, turn_tap=2, phone_on_base=1,
+                  open_drawer=3, water_plants=1, put_money_in_safe=3, take_money_out_safe=3,
+                  place_wine_at_rack_location=1, stack_blocks=60)
     for n, v in counts.items():
         cls = tasks.task_class(n)
         assert cls.num_variations == v
@@ -76,12 +86,12 @@ def test_instructions_and_variations():
     assert tasks.load("phone_on_base").instruction(0) == "put the phone on the base"
     with pytest.raises(ValueError, match="20"):
         jar.instruction(20)
-    words = tasks.all_instructions()
-    assert len(words) == 47 and len(set(words)) == 47
+    words = tasks.all_instructions()  # the vocabulary's sentences: every variation of the twelve tasks, distinct
+    assert len(words) == sum(counts.values()) == 118 and len(set(words)) == 118
     assert COLOUR_NAMES[:4] == ("red", "maroon", "lime", "green") and len(COLOUR_RGB) == 20
 
 
-@pytest.mark.parametrize("scene_name", list(tasks.TASK_SCENES))
+@pytest.mark.parametrize("scene_name", [s for s in tasks.TASK_SCENES if s in ("jars", "grill", "tap", "phone")])
 def test_scene_models(scene_name):
     """Tasks of a scene share the MJCF; every colliding pair is in MJX-JAX's table; meshes stay small."""
     names = tasks.TASK_SCENES[scene_name]
@@ -123,7 +133,7 @@ def _rollout(name: str) -> dict:
     V, K = env.num_variations, env.num_expert_keyframes
     rows = np.arange(ROWS)
     var = np.where(rows < N_EXPERT, rows % V, rows % V).astype(np.int32)
-    keys = jax.random.split(jax.random.key(tasks.ALL_TASKS.index(name) + 1), ROWS)
+    keys = jax.random.split(jax.random.key(tasks.VIEWSHIFT_TASKS.index(name) + 1), ROWS)
     s0 = rollout.compiled(env, "reset")(keys, jnp.asarray(var))
     exp_var = var.copy()
     if V > 1:
@@ -166,7 +176,7 @@ def _rollout(name: str) -> dict:
     return out
 
 
-@pytest.mark.parametrize("name", tasks.ALL_TASKS)
+@pytest.mark.parametrize("name", tasks.VIEWSHIFT_TASKS)
 def test_expert_succeeds(name):
     r = _rollout(name)
     assert r["finite"]
@@ -175,7 +185,7 @@ def test_expert_succeeds(name):
     assert n_ok == N_EXPERT, f"{name}: expert succeeded in {n_ok}/{N_EXPERT}: {r['success'][:N_EXPERT]}"
 
 
-@pytest.mark.parametrize("name", tasks.ALL_TASKS)
+@pytest.mark.parametrize("name", tasks.VIEWSHIFT_TASKS)
 def test_success_false_at_reset(name):
     r = _rollout(name)
     assert not r["success0"].any() and not r["region0"].any()
@@ -188,13 +198,13 @@ def test_success_false_at_reset(name):
         assert not np.asarray(succ(s)).any()
 
 
-@pytest.mark.parametrize("name", [n for n in tasks.ALL_TASKS if tasks.task_class(n).num_variations > 1])
+@pytest.mark.parametrize("name", [n for n in tasks.VIEWSHIFT_TASKS if tasks.task_class(n).num_variations > 1])
 def test_wrong_target_expert_fails(name):
     r = _rollout(name)
     assert not r["success"][ROW_WRONG] and not r["region"][ROW_WRONG]
 
 
-@pytest.mark.parametrize("name", [n for n in tasks.ALL_TASKS if n != "turn_tap"])
+@pytest.mark.parametrize("name", [n for n in tasks.VIEWSHIFT_TASKS if n != "turn_tap"])
 def test_not_success_while_grasped_in_region(name):
     r = _rollout(name)
     assert r["region"][ROW_HOLD], f"{name}: the held object should be inside the target region"
@@ -203,7 +213,7 @@ def test_not_success_while_grasped_in_region(name):
 
 def test_random_keyframes_rarely_succeed():
     n = ok = 0
-    for name in tasks.ALL_TASKS:
+    for name in tasks.VIEWSHIFT_TASKS:
         r = _rollout(name)
         rows = [ROW_HOLD + 1, ROW_HOLD + 2] + ([ROW_HOLD] if name == "turn_tap" else [])
         ok += int(r["success"][rows].sum())
@@ -211,7 +221,7 @@ def test_random_keyframes_rarely_succeed():
     assert ok <= max(1, math.floor(0.05 * n)), f"random keyframes succeeded in {ok}/{n} episodes"
 
 
-@pytest.mark.parametrize("name", tasks.ALL_TASKS)
+@pytest.mark.parametrize("name", tasks.VIEWSHIFT_TASKS)
 def test_expert_keyframes_well_formed(name):
     """Inside SCENE_BOUNDS, unit quaternions with w >= 0, every move >= 2 cm or >= 10 deg (a repeated pose only
     with a gripper change), and the expected static length K."""
@@ -233,7 +243,7 @@ def test_expert_keyframes_well_formed(name):
 
 
 # ---------------------------------------------------------------------------------------------- smoke
-@pytest.mark.parametrize("name", tasks.ALL_TASKS)
+@pytest.mark.parametrize("name", tasks.VIEWSHIFT_TASKS)
 def test_smoke_shapes_step_render_colours(name):
     r = _rollout(name)
     env = r["env"]
@@ -261,7 +271,7 @@ def test_bad_variation_and_layout_bounds():
     env = tasks.load("phone_on_base")
     with pytest.raises(ValueError):
         env.instruction(1)
-    for name in tasks.ALL_TASKS:
+    for name in tasks.VIEWSHIFT_TASKS:
         r = _rollout(name)
         s0 = r["s0"]
         m = r["env"].mj_model

@@ -1,29 +1,43 @@
-"""Task registry: the paper's six view-shift tasks in four scenes, plus the world's smoke task ``pick_block``.
+"""Task registry: the paper's twelve tasks (Table 1) in nine scenes, plus the world's smoke task ``pick_block``.
 
     from envs import tasks
     env = tasks.load("close_jar")        # built once per (name, config) per process
-    tasks.ALL_TASKS                      # the six paper tasks
+    tasks.ALL_TASKS                      # the twelve paper tasks (Table 1)
+    tasks.VIEWSHIFT_TASKS                # the six of the view-shift table (Table 2)
     tasks.all_instructions()             # every instruction of every task and variation (the vocabulary)
 
 Tasks of one scene (``TASK_SCENES``) build the identical MJCF; only their layout, success check and expert
 differ. Every task is an ``envs.tasks.base.TaskEnv``; the modules ``layout`` (colours, regions, spawn sampling),
 ``grasp`` (clearance-based grasp yaws), ``expert`` (keyframe rows, pick-and-place) and ``mjcf`` (shared MJCF
-pieces) hold what the scenes share. ``PRETRAIN_TASKS`` are the tasks whose trajectories feed pretraining (paper App. B: open_jar and
-meat_on_grill share scenes with close_jar and meat_off_grill but their trajectories stay unseen).
+pieces) hold what the scenes share. ``PRETRAIN_TASKS`` are the tasks whose trajectories feed pretraining, one per
+scene (paper App. B: open_jar, meat_on_grill and take_money_out_safe share scenes with close_jar, meat_off_grill and
+put_money_in_safe, but their trajectories stay unseen). ``VIEWSHIFT_TASKS`` keeps the first six in the order the
+view-shift table and earlier results use; the instruction vocabulary covers all twelve (a policy run keeps the
+vocabulary it started with: ``gem3d_jax.policy.train.prepare_config``).
 """
 
 from __future__ import annotations
 
 import importlib
 
-ALL_TASKS: tuple[str, ...] = ("close_jar", "open_jar", "meat_off_grill", "meat_on_grill", "turn_tap", "phone_on_base")
+VIEWSHIFT_TASKS: tuple[str, ...] = ("close_jar", "open_jar", "meat_off_grill", "meat_on_grill", "turn_tap",
+                                    "phone_on_base")
+PART2_TASKS: tuple[str, ...] = ("open_drawer", "water_plants", "put_money_in_safe", "take_money_out_safe",
+                                "place_wine_at_rack_location", "stack_blocks")
+ALL_TASKS: tuple[str, ...] = VIEWSHIFT_TASKS + PART2_TASKS
 TASK_SCENES: dict[str, tuple[str, ...]] = {
     "jars": ("close_jar", "open_jar"),
     "grill": ("meat_off_grill", "meat_on_grill"),
     "tap": ("turn_tap",),
     "phone": ("phone_on_base",),
+    "drawer": ("open_drawer",),
+    "plants": ("water_plants",),
+    "safe": ("put_money_in_safe", "take_money_out_safe"),
+    "wine": ("place_wine_at_rack_location",),
+    "blocks": ("stack_blocks",),
 }
-PRETRAIN_TASKS: tuple[str, ...] = ("close_jar", "meat_off_grill", "turn_tap", "phone_on_base")
+PRETRAIN_TASKS: tuple[str, ...] = ("close_jar", "meat_off_grill", "turn_tap", "phone_on_base", "open_drawer",
+                                   "water_plants", "put_money_in_safe", "place_wine_at_rack_location", "stack_blocks")
 
 # name -> (module, class)
 _CLASSES: dict[str, tuple[str, str]] = {
@@ -71,7 +85,7 @@ def load(name: str, config=None):
 
 
 def scene_of(name: str) -> str:
-    """The scene ('jars', 'grill', 'tap', 'phone') of a paper task."""
+    """The scene (a key of ``TASK_SCENES``: 'jars', 'grill', ..., 'blocks') of a paper task."""
     for s, names in TASK_SCENES.items():
         if name in names:
             return s

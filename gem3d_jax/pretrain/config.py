@@ -23,6 +23,7 @@ import numpy as np
 
 from envs import workspace
 from envs.tasks import LOADABLE as _TASKS
+from envs.tasks import PRETRAIN_TASKS as _PRETRAIN_TASKS
 from gem3d_jax.config import (BOUNDS, FLAG, IMAGE_SIDE, LR, SEED, Checked, CollectConfig, Domain, count, number,
                               one_of, optional, seq, text)
 from gem3d_jax.errors import ConfigError, ConfigWarning
@@ -339,7 +340,9 @@ class PretrainDataConfig(Checked):
     """Where the episodes are and how frames are used."""
 
     root: str = "data/pretrain"  # episodes root (root/<task>/episode_*.npz, surround8 rig)
-    tasks: tuple[str, ...] = ("close_jar", "meat_off_grill", "turn_tap", "phone_on_base")
+    # the paper's nine pretraining scenes, one task each (envs.tasks.PRETRAIN_TASKS); the tiny and small presets name
+    # their own (one and three scenes: CI minutes, and reproducible committed CPU results)
+    tasks: tuple[str, ...] = _PRETRAIN_TASKS
     input_views: str = "all"  # 'all' = front + 8 surrounding (paper: sampled from the recorded views) | 'front'
     num_sup_views: int = 8  # supervision views per step: 8 / 4 / 2 (evenly spread), 0 = no splatting
     heldout_episodes: int = 2  # per task, the last episodes (by file order) are held out for evaluation
