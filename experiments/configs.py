@@ -30,7 +30,8 @@ from gem3d_jax.pretrain.config import (
     SplatConfig,
 )
 
-__all__ = ["PRESETS", "pretrain_preset", "policy_preset", "gem3d_model", "policy_model", "with_workdir",
+__all__ = ["PRESETS", "pretrain_preset", "policy_preset", "policy_aux", "AUX_SIZES", "gem3d_model", "policy_model",
+           "with_workdir",
            # the schemas, re-exported for older imports
            "CollectConfig", "EvalConfig", "PolicyRun", "PolicyTrainConfig", "PretrainRun", "PretrainTrainConfig",
            "SplatConfig"]
@@ -71,7 +72,7 @@ def policy_model(name: str, **overrides) -> PolicyConfig:
     dropout), ``"default"`` (one GPU: D = 48, p = 4 -> 1728 tokens, 256 latents x 256, depth 4) or ``"paper"`` (D =
     100, p = 5 -> 8000 tokens + 77 language, 2048 latents x 512, depth 6, 8 x 64 heads)."""
     base = {
-        "test": dict(D=16, patch=4, voxel_dim=16, max_lang_len=16, num_latents=32, latent_dim=64, depth=1,
+        "test": dict(D=16, patch=4, voxel_dim=16, max_lang_len=8, num_latents=32, latent_dim=64, depth=1,
                      latent_heads=2, latent_dim_head=32, cross_dim_head=32, final_dim=16, head_hidden=64,
                      input_dropout=0.0, attn_dropout=0.0, total_steps=100),
         "default": dict(total_steps=3000),
@@ -160,7 +161,9 @@ def policy_preset(name: str) -> PolicyRun:
         # lr 3e-3 with a cosine schedule and the learning study's options (see the small preset below): 600 steps
         # fit 49% of the training keyframes within 1 voxel and +-1 bin, against 27% with PerAct's settings and a
         # constant 1e-3 (seed 0, results/policy_learning.md).
-        pol = policy_model("test", D=TINY_D, patch=4, total_steps=300, voxel_dim=8, final_dim=8, teacher_dim=16,
+        # max_lang_len 16: the presets tokenize every registered instruction (the longest has 14 words)
+        pol = policy_model("test", D=TINY_D, patch=4, max_lang_len=16, total_steps=300, voxel_dim=8, final_dim=8,
+                           teacher_dim=16,
                            upsample="transpose", lr=3e-3, augment=False, lr_schedule="cosine", warmup_frac=0.05,
                            trans_label_sigma=1.0, rot_label_sigma=1.0, pos_init_std=0.02, head_norm="running",
                            decoder_residual=True)
@@ -178,7 +181,8 @@ def policy_preset(name: str) -> PolicyRun:
         # label smoothing of 1 voxel / 1 bin, a positional encoding initialised at std 0.02 (PerAct: 1, which
         # drowns the scene content of the tokens), running standardisation of the heads' pooled features and
         # Perceiver IO's decoder query residual.
-        pol = policy_model("test", D=TINY_D, patch=4, voxel_dim=16, final_dim=16, teacher_dim=16, num_latents=64,
+        pol = policy_model("test", D=TINY_D, patch=4, max_lang_len=16, voxel_dim=16, final_dim=16, teacher_dim=16,
+                           num_latents=64,
                            latent_dim=128, depth=2, head_hidden=128, total_steps=3000, lr=1e-3,
                            lr_schedule="cosine", warmup_frac=0.05, trans_label_sigma=1.0, rot_label_sigma=1.0,
                            pos_init_std=0.02, head_norm="running", decoder_residual=True, augment=True)
@@ -210,6 +214,37 @@ def policy_preset(name: str) -> PolicyRun:
             eval=EvalConfig(episodes=100, max_keyframes=25, shifts=("none", "moderate", "large"), batch_size=100),
         )
     raise UnknownNameError("preset", name, f"must be one of {', '.join(map(repr, PRESETS))}")
+
+
+# The joint 3D baselines' branch per preset (issue 18; gem3d_jax/policy/aux_gnfactor.py, aux_manigaussian.py).
+# 'paper' keeps the official sizes (ResNetFC 512 x 5 blocks, 512 rays, 64 + 32 samples; PolicyConfig's defaults);
+# the smaller presets shrink the MLP and the ray budget, which is the branch's cost. The ray range is ours at every
+# preset: our cameras are 1 m from the workspace centre and the box reaches 0.69 m from it, so rays are sampled in
+# [0.3, 1.7] m (the official [0.1, 4.0] m fits RLBench's cameras and would put most samples outside the volume).
+_RAY_RANGE = dict(nerf_near=0.3, nerf_far=1.7)
+AUX_SIZES = {
+    "tiny": dict(aux_hidden=32, aux_blocks=2, aux_combine_layer=2, nerf_rays=128, nerf_coarse=24, nerf_fine=8,
+                 nerf_fine_depth=4, **_RAY_RANGE),
+    "small": dict(aux_hidden=64, aux_blocks=3, aux_combine_layer=2, nerf_rays=256, nerf_coarse=32, nerf_fine=16,
+                  nerf_fine_depth=8, **_RAY_RANGE),
+    "default": dict(aux_hidden=128, aux_blocks=4, aux_combine_layer=3, nerf_rays=512, nerf_coarse=48, nerf_fine=16,
+                    nerf_fine_depth=8, **_RAY_RANGE),
+    "paper": dict(**_RAY_RANGE),
+}
+
+
+def policy_aux(run: PolicyRun, aux: str) -> PolicyRun:
+    """``run`` (a policy preset) as a joint 3D baseline: ``aux`` 'manigaussian' (method manigaussian_joint) or
+    'gnfactor', PerAct's policy (no distillation) with the preset's branch sizes (``AUX_SIZES``), and demonstrations
+    from a surround8 collection (the ring views supervise the branch; the front view is the policy's observation;
+    same collection seed, so the same episodes as the front-only demonstrations) under ``<root>/../policy_surround8``."""
+    if aux == "none":
+        return run
+    pol = run.policy.replace(aux=aux, distill="none", **AUX_SIZES.get(run.preset, {}))
+    root = run.data.root
+    if root.rstrip("/").endswith("/front"):
+        root = root.rstrip("/")[: -len("front")] + "policy_surround8"
+    return replace(run, policy=pol, data=replace(run.data, root=root))
 
 
 def with_workdir(cfg, workdir: str):

@@ -4,6 +4,12 @@
     python -m experiments.policy --tasks phone_on_base,meat_on_grill,turn_tap --preset default
     python -m experiments.policy --task turn_tap --policy.distill none    # PerAct-style baseline
     python -m experiments.policy --task turn_tap --teacher runs/pretrain_default --train.steps 5000
+    python -m experiments.policy --task turn_tap --policy.aux gnfactor      # GNFactor (joint NeRF branch)
+    python -m experiments.policy --task turn_tap --policy.aux manigaussian  # ManiGaussian (joint Gaussians + dynamics)
+
+--policy.aux manigaussian|gnfactor trains PerAct's policy with the joint 3D branch (no distillation) at the preset's
+branch sizes (experiments/configs.py AUX_SIZES), on surround8 demonstrations collected from the same env seeds as the
+front-view ones (their front view is the observation, the 8 ring views supervise the branch).
 
 With no --teacher the preset's pretraining run is used (and trained first if missing); missing demonstrations are
 collected. Writes checkpoints at 80% and 100% of training, config.json, tokenizer.json, metrics.jsonl, and
@@ -42,14 +48,28 @@ def parse(argv):
     for t in tasks:
         task_class(t)  # an unknown task: UnknownNameError listing the tasks, before any work
     run = dataclasses.replace(run, data=dataclasses.replace(run.data, tasks=tasks))
+    aux = _aux_override(rest)
+    if aux is not None and aux != "none":  # the preset's branch sizes and surround-view data first; flags win after
+        run = configs.policy_aux(run, aux)
     run = config_lib.apply_overrides(run, rest)
     if args.teacher:
         run = dataclasses.replace(run, teacher=args.teacher)
     if args.workdir:
         run = dataclasses.replace(run, workdir=args.workdir)
     elif run.workdir == configs.policy_preset(args.preset).workdir:
-        run = dataclasses.replace(run, workdir=f"{run.workdir}_{'-'.join(tasks)}_{run.policy.distill}")
+        suffix = run.policy.distill if run.policy.aux == "none" else run.policy.aux
+        run = dataclasses.replace(run, workdir=f"{run.workdir}_{'-'.join(tasks)}_{suffix}")
     return args, run
+
+
+def _aux_override(rest: list) -> str | None:
+    """The value of ``--policy.aux`` among the override flags (None if absent)."""
+    for i, tok in enumerate(rest):
+        if tok.startswith("--policy.aux="):
+            return tok.split("=", 1)[1]
+        if tok == "--policy.aux" and i + 1 < len(rest):
+            return rest[i + 1]
+    return None
 
 
 @cli

@@ -43,8 +43,11 @@ def pretrain_data(run, progress: bool = True) -> None:
 
 
 def policy_data(run, progress: bool = True) -> None:
-    """Collect the policy run's front-view demonstrations of every task whose folder is empty."""
-    _collect_missing(run.data.tasks, run.data.root, run.collect, "front", progress)
+    """Collect the policy run's demonstrations of every task whose folder is empty: front view only, or, for the
+    joint 3D baselines (``policy.aux`` set), the surround8 rig whose front view is the observation and whose 8 ring
+    views supervise the branch (the same env seeds, so the same episodes)."""
+    views = "front" if run.policy.aux == "none" else "surround8"
+    _collect_missing(run.data.tasks, run.data.root, run.collect, views, progress)
 
 
 def teacher(run, progress: bool = True):

@@ -48,7 +48,9 @@ the env's physics are compiled once per process and loaded from JAX's persistent
 
 Methods: gem3d (multi-step distillation from the GEM3D teacher), single_step, pretrain_finetune, peract (no
 pretraining, no distillation), manigaussian_distill (multi-step distillation, the ManiGaussian-style pretraining
-run as teacher).
+run as teacher), and the baselines that learn their 3D representation jointly with the policy from surround-view
+demonstrations: manigaussian_joint (Gaussians regressed from the policy's volume, rendered, plus the dynamics branch)
+and gnfactor (a NeRF branch on the same volume).
 """
 
 from __future__ import annotations
@@ -77,7 +79,11 @@ METHODS = {  # name: (policy distill mode, teacher kind or None)
     "single_step": ("single_step", "gem3d"),
     "pretrain_finetune": ("pretrain_finetune", "gem3d"),
     "manigaussian_distill": ("multi_step", "manigaussian"),
+    # the joint 3D baselines (issue 18): PerAct's policy plus a branch trained with it (PolicyConfig.aux)
+    "manigaussian_joint": ("none", None),
+    "gnfactor": ("none", None),
 }
+METHOD_AUX = {"manigaussian_joint": "manigaussian", "gnfactor": "gnfactor"}  # method -> PolicyConfig.aux
 PROTOCOLS = ("single_task", "multi_task")
 SHIFTS = ("none", "moderate", "large")
 SHIFT_NAMES = {"none": "train view", "moderate": "moderate (0-30 deg)", "large": "large (60-90 deg)"}
@@ -140,7 +146,8 @@ PAPER = {
     },
 }
 PAPER_ROW_OF = {  # our method -> the paper's row, per paper table
-    "table2": {"peract": "PerAct", "gem3d": "GEM3D", "manigaussian_distill": "ManiGaussian (w Distill)"},
+    "table2": {"peract": "PerAct", "gem3d": "GEM3D", "manigaussian_distill": "ManiGaussian (w Distill)",
+               "manigaussian_joint": "ManiGaussian"},
     "multi_task": {"peract": "PerAct", "gem3d": "GEM3D", "manigaussian_distill": "ManiGaussian (w Distill)"},
     "policy_ablation": {"gem3d": "GEM3D", "single_step": "single-step", "pretrain_finetune": "pretrain-finetune"},
     "views_ablation": {},
@@ -396,7 +403,7 @@ class Table:
         from experiments import configs
 
         distill, kind = METHODS[key.method]
-        run = configs.policy_preset(self.preset)
+        run = configs.policy_aux(configs.policy_preset(self.preset), METHOD_AUX.get(key.method, "none"))
         run = dataclasses.replace(
             run, workdir=self.policy_dir(key),
             policy=run.policy.replace(distill=distill, total_steps=self.steps),
@@ -505,7 +512,7 @@ class Table:
 
         print(f"training policy {key.id} ({run.train.steps} steps) in {run.workdir}", flush=True)
         t = time.perf_counter()
-        prepare.policy_data(run, progress=_progress())
+        prepare.policy_data(run, progress=_progress())  # surround8 views for the joint 3D baselines
         summ = pol_train.train(run, progress=_progress())
         wall = time.perf_counter() - t
         new = self._adopt(key, run.workdir, adopted=False)
@@ -548,9 +555,12 @@ class Table:
 
         cfg = ckpt_lib.read_config_dict(workdir)
         distill = cfg["policy"]["distill"]
-        if distill != METHODS[key.method][0] or tuple(cfg["data"]["tasks"]) != tuple(key.tasks):
-            raise DataError(f"{workdir}: a policy of distill={distill!r} on {cfg['data']['tasks']}, not "
-                             f"{key.method} ({METHODS[key.method][0]}) on {list(key.tasks)}")
+        aux = cfg["policy"].get("aux", "none")  # configs written before the joint baselines have none
+        if distill != METHODS[key.method][0] or tuple(cfg["data"]["tasks"]) != tuple(key.tasks) \
+                or aux != METHOD_AUX.get(key.method, "none"):
+            raise DataError(f"{workdir}: a policy of distill={distill!r}, aux={aux!r} on {cfg['data']['tasks']}, not "
+                            f"{key.method} ({METHODS[key.method][0]}, aux={METHOD_AUX.get(key.method, 'none')!r}) on "
+                            f"{list(key.tasks)}")
         teacher_kind = None
         tj = os.path.join(workdir, "teacher.json")
         if os.path.exists(tj):

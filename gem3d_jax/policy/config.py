@@ -20,7 +20,7 @@ from gem3d_jax.errors import ConfigError, ConfigWarning
 from gem3d_jax.geometry.bounds import bounds_array
 
 __all__ = ["PolicyConfig", "PolicyDataConfig", "PolicyTrainConfig", "EvalConfig", "PolicyRun", "DISTILL_MODES",
-           "TEACHER_MODES", "FEATURE_NORMS", "DTYPES", "SHIFT_NAMES", "num_rot_bins", "validate"]
+           "TEACHER_MODES", "AUX_MODES", "FEATURE_NORMS", "DTYPES", "SHIFT_NAMES", "num_rot_bins", "validate"]
 
 # 'multi_step' (GEM3D), 'single_step' (the x_t term only), 'none' (PerAct), 'pretrain_finetune' (the pretrained
 # extractor as the encoder, fine-tuned): see policy/distill.py
@@ -28,6 +28,10 @@ DISTILL_MODES = ("multi_step", "single_step", "none", "pretrain_finetune")
 TEACHER_MODES = ("multi_step", "single_step")  # modes whose train step runs a frozen teacher
 FEATURE_NORMS = ("none", "layer", "running")  # the action MLP's input normalisation (policy/heads.py)
 DTYPES = ("float32", "bfloat16")
+# The joint auxiliary 3D branch trained with the policy (issue 18): 'none' (PerAct / GEM3D), 'manigaussian'
+# (policy/aux_manigaussian.py: Gaussians regressed from d0 + the dynamics branch), 'gnfactor' (policy/aux_gnfactor.py:
+# a NeRF MLP on trilinear samples of d0). Both need surround views in the demonstrations.
+AUX_MODES = ("none", "manigaussian", "gnfactor")
 
 
 def num_rot_bins(rot_res_deg: int) -> int:
@@ -115,6 +119,25 @@ class PolicyConfig:
     aug_max_yaw_deg: float = 45.0
     aug_yaw_step_deg: float = 5.0
     aug_tries: int = 10              # PerAct: 10 retries, else the unperturbed sample
+    # --- joint auxiliary 3D branch (GNFactor / ManiGaussian baselines; 'none' = today's policy, nothing added)
+    aux: str = "none"                # 'none' | 'manigaussian' | 'gnfactor'
+    aux_weight: float = 0.01         # L = L_action + aux_weight * L_aux (GNFactor / ManiGaussian lambda_nerf 0.01)
+    aux_hidden: int = 512            # ResNetFC width (both official: 512)
+    aux_blocks: int = 5              # ResNetFC blocks (official: 5)
+    aux_combine_layer: int = 3       # blocks the d0 latent is added into (official: 3)
+    aux_pe_freqs: int = 6            # positional encoding of box-normalised xyz (official: 6 octaves, factor 1.5)
+    aux_pe_factor: float = 1.5
+    aux_splat_backend: str = "auto"  # ManiGaussian: gem3d_jax.splat backend ('auto' | 'tiled' | 'pallas' | 'dense')
+    aux_tile_capacity: int = 1024    # ManiGaussian: Gaussians per 16 x 16 tile list
+    mg_dyna_weight: float = 0.1      # ManiGaussian lambda_dyna (0.1: the official geo+sem+dyna script; yaml 0.01)
+    mg_dyna_warmup_frac: float = 0.03  # dynamics loss on from this fraction of total_steps (official 3000 / 100010)
+    mg_scale_max: float = 0.05       # ManiGaussian: scale = min(exp(raw), 0.05) metres
+    nerf_rays: int = 512             # GNFactor: rays per sample per step, from one random view (official 512)
+    nerf_coarse: int = 64            # stratified samples per ray (official 64)
+    nerf_fine: int = 32              # fine samples per ray, of which nerf_fine_depth near the coarse depth (32 / 16)
+    nerf_fine_depth: int = 16
+    nerf_near: float = 0.1           # ray sampling range, metres along the ray (official z_near 0.1, z_far 4.0)
+    nerf_far: float = 4.0
     # --- numerics
     dtype: str = "float32"           # matmul/conv dtype: 'float32' | 'bfloat16' (params, softmax, losses: float32)
 
@@ -134,6 +157,12 @@ class PolicyConfig:
         grad_clip_norm=WEIGHT, lr_schedule=one_of("constant", "cosine"), warmup_frac=FRACTION,
         trans_label_sigma=WEIGHT, rot_label_sigma=WEIGHT, augment=FLAG, aug_trans_frac=number(0.0, 0.5),
         aug_max_yaw_deg=number(0.0, 180.0), aug_yaw_step_deg=number(0.0, 180.0, lo_open=True), aug_tries=count(),
+        aux=one_of(*AUX_MODES), aux_weight=WEIGHT, aux_hidden=count(), aux_blocks=count(), aux_combine_layer=count(0),
+        aux_pe_freqs=count(0, 16), aux_pe_factor=number(0.0, lo_open=True),
+        aux_splat_backend=one_of("auto", "tiled", "pallas", "dense"), aux_tile_capacity=count(1, 1 << 20),
+        mg_dyna_weight=WEIGHT, mg_dyna_warmup_frac=FRACTION, mg_scale_max=number(0.0, 1.0, lo_open=True),
+        nerf_rays=count(), nerf_coarse=count(2), nerf_fine=count(0), nerf_fine_depth=count(0),
+        nerf_near=number(0.0, lo_open=True), nerf_far=number(0.0, lo_open=True),
         dtype=one_of(*DTYPES))
 
     def __post_init__(self):
@@ -188,6 +217,11 @@ class PolicyConfig:
         if self.trans_label_sigma > self.D:
             raise ConfigError("PolicyConfig.trans_label_sigma", self.trans_label_sigma,
                               f"must be <= D={self.D} voxels (a wider target is flat)")
+        if self.nerf_fine_depth > self.nerf_fine:
+            raise ConfigError("PolicyConfig.nerf_fine_depth", self.nerf_fine_depth,
+                              f"must be <= nerf_fine={self.nerf_fine} (they are part of the fine samples)")
+        if self.nerf_far <= self.nerf_near:
+            raise ConfigError("PolicyConfig.nerf_far", self.nerf_far, f"must be > nerf_near={self.nerf_near}")
         if self.rot_label_sigma > self.rot_bins:
             raise ConfigError("PolicyConfig.rot_label_sigma", self.rot_label_sigma,
                               f"must be <= the {self.rot_bins} rotation bins (a wider target is flat)")

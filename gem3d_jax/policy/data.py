@@ -14,6 +14,11 @@ time feature counting the keyframes already reached (0 at the first frame).
 
 All image frames are stored once in a device-resident table; ``make_batch`` gathers a batch from transition ids
 and back-projects depth on the device.
+
+The joint 3D baselines (``PolicyConfig.aux``: GNFactor, ManiGaussian) also need the surround views of every frame:
+``load_transitions(..., sup_views=True)`` reads surround8 episodes (the 8 ring cameras plus the front one, collected
+from the same env seeds as the front-view demonstrations) and keeps the front view as the policy's observation and
+the 8 others as supervision (``sup_rgb`` (F, 8, H, W, 3), ``sup_K``, ``sup_cam2world``).
 """
 
 from __future__ import annotations
@@ -82,9 +87,21 @@ class TransitionTable:
                 "trans": {k: jnp.asarray(v) for k, v in self.trans.items()}}
 
 
-def load_transitions(cfg: PolicyDataConfig, tokenizer) -> TransitionTable:
-    """Read episodes of ``cfg.tasks`` and build the transition table (raises naming a missing task folder)."""
-    fr = {k: [] for k in ("rgb", "depth", "K", "cam2world")}
+def _surround_indices(ep: ep_lib.Episode) -> list[int]:
+    """The views of an episode other than the front one (ValueError if there are none: a front-only collection)."""
+    names = [str(n) for n in ep.arrays.get("camera_names", np.asarray([FRONT]))]
+    idx = [i for i, n in enumerate(names) if n != FRONT]
+    if not idx:
+        raise ValueError(f"{ep.path} has only the front view; the joint 3D baselines (policy.aux) need surround "
+                         f"views: collect with `python -m experiments.collect --views surround8`")
+    return idx
+
+
+def load_transitions(cfg: PolicyDataConfig, tokenizer, sup_views: bool = False) -> TransitionTable:
+    """Read episodes of ``cfg.tasks`` and build the transition table (raises naming a missing task folder).
+    ``sup_views``: also keep every frame's surround views (see the module docstring)."""
+    fr = {k: [] for k in ("rgb", "depth", "K", "cam2world") + (("sup_rgb", "sup_K", "sup_cam2world")
+                                                                if sup_views else ())}
     tr = {k: [] for k in ("obs", "next", "proprio", "lang_ids", "lang_mask", "action_pos", "action_quat",
                           "action_grip", "action_coll")}
     info = []
@@ -107,6 +124,11 @@ def load_transitions(cfg: PolicyDataConfig, tokenizer) -> TransitionTable:
             fr["depth"].append(ep["depth"][:, v])
             fr["K"].append(np.repeat(np.asarray(ep["K"], np.float32)[v][None], len(img), 0))
             fr["cam2world"].append(np.repeat(np.asarray(ep["cam2world"], np.float32)[v][None], len(img), 0))
+            if sup_views:
+                sv = _surround_indices(ep)
+                fr["sup_rgb"].append(ep["rgb"][:, sv])
+                fr["sup_K"].append(np.repeat(np.asarray(ep["K"], np.float32)[sv][None], len(img), 0))
+                fr["sup_cam2world"].append(np.repeat(np.asarray(ep["cam2world"], np.float32)[sv][None], len(img), 0))
             offset += len(img)
             ids, mask = tokenizer.encode(ep.instruction)
             g = np.asarray(ep["gripper_open"], bool)
@@ -148,9 +170,11 @@ def frame_observations(frames: dict, rows: jax.Array):
     return rgb, points, valid
 
 
-def make_batch(table: dict, ids: jax.Array, with_next: bool = True) -> dict:
+def make_batch(table: dict, ids: jax.Array, with_next: bool = True, with_next_sup: bool = False) -> dict:
     """Gather transitions ``ids`` (B,) into the policy train step's batch dict (jit me). With a cached teacher table
-    (``table['frames']['teacher']``) the batch also carries ``teacher_tokens`` (and ``next_teacher_tokens``)."""
+    (``table['frames']['teacher']``) the batch also carries ``teacher_tokens`` (and ``next_teacher_tokens``); with
+    surround views in the table, ``sup_rgb`` (B, V, H, W, 3) float32 [0, 1], ``sup_K``, ``sup_cam2world`` of o_t
+    (and, ``with_next_sup``, ``next_sup_rgb`` of o_{t+1}: the same rig)."""
     t = jax.tree.map(lambda a: a[ids], table["trans"])
     rgb, points, valid = frame_observations(table["frames"], t["obs"])
     batch = {
@@ -159,6 +183,12 @@ def make_batch(table: dict, ids: jax.Array, with_next: bool = True) -> dict:
         "action_pos": t["action_pos"], "action_quat": t["action_quat"],
         "action_grip": t["action_grip"], "action_coll": t["action_coll"],
     }
+    fr = table["frames"]
+    if "sup_rgb" in fr:
+        batch["sup_rgb"] = fr["sup_rgb"][t["obs"]].astype(jnp.float32) / 255.0
+        batch["sup_K"], batch["sup_cam2world"] = fr["sup_K"][t["obs"]], fr["sup_cam2world"][t["obs"]]
+        if with_next_sup:
+            batch["next_sup_rgb"] = fr["sup_rgb"][t["next"]].astype(jnp.float32) / 255.0
     if "teacher" in table["frames"]:  # cached teacher tokens (distill.teacher_token_table): no o_{t+1} images needed
         batch["teacher_tokens"] = table["frames"]["teacher"][t["obs"]]
         if with_next:

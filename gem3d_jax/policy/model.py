@@ -4,6 +4,8 @@
   --PerceiverIO (latent dynamics)--> decoder output; its grid part is x_{t+1} (T tokens)
   --PerAct heads--> translation logits over D^3, 3 x 72 rotation bins, gripper (2), collision (2)   [or an L2 vector]
   distillation (train step): one linear map C -> C_f of x_t and x_{t+1}, compared with the frozen teacher's tokens.
+  joint 3D branch (``cfg.aux``, train step only): d0 -> Gaussians rendered by splatting (policy/aux_manigaussian.py)
+  or a NeRF field rendered by volume quadrature (policy/aux_gnfactor.py), supervised by surround-view images.
 
 Sizes are in :class:`gem3d_jax.policy.config.PolicyConfig`, with the paper's values given field by field; the presets
 are built in ``experiments/configs.py``.
@@ -31,7 +33,8 @@ class PolicyOutputs:
     trans (B, D, D, D) float32 translation logits, rot (B, 3, R), grip (B, 2), coll (B, 2) logits (discrete head;
     None with 'l2'); l2 (B, 9) regression [xyz in [-1,1] of the bounds, quat wxyz, grip, coll] (None with 'discrete');
     x_t (B, T, C) encoder tokens; x_next (B, T, C) Perceiver output grid (x_{t+1});
-    z_t, z_next (B, T, C_f) their distillation projections (None unless a teacher mode is on).
+    z_t, z_next (B, T, C_f) their distillation projections (None unless a teacher mode is on);
+    d0 (B, D, D, D, C_v) the voxel volume the joint 3D branch reads (None unless ``cfg.aux`` is on).
     """
 
     trans: jax.Array | None
@@ -43,6 +46,7 @@ class PolicyOutputs:
     x_next: jax.Array
     z_t: jax.Array | None
     z_next: jax.Array | None
+    d0: jax.Array | None = None
 
 
 class PolicyModel(nnx.Module):
@@ -100,6 +104,8 @@ class PolicyModel(nnx.Module):
         # One linear map C -> C_f for both x_t and x_{t+1} (paper: "a linear map"; sharing is our choice).
         self.distill_proj = (nnx.Linear(C, cfg.teacher_dim, kernel_init=fan_in_uniform, rngs=rngs)
                              if cfg.uses_teacher else None)
+        # the joint 3D branch is built last, so that every other parameter draws the same keys as without it
+        self.aux_head = _aux_head(cfg, rngs)
 
     def __call__(self, rgb, points, valid, proprio, lang_ids, lang_mask, *, key: jax.Array | None = None,
                  trans_idx: jax.Array | None = None, update_stats: bool = False) -> PolicyOutputs:
@@ -133,7 +139,7 @@ class PolicyModel(nnx.Module):
             z_t = self.distill_proj(enc["x_t"].astype(jnp.float32))
             z_next = self.distill_proj(x_next.astype(jnp.float32))
         return PolicyOutputs(trans=trans, rot=rot, grip=grip, coll=coll, l2=l2, x_t=enc["x_t"], x_next=x_next,
-                             z_t=z_t, z_next=z_next)
+                             z_t=z_t, z_next=z_next, d0=d0 if self.aux_head is not None else None)
 
 
     def _local_features(self, trans, trans_idx, x_t, x_next, u) -> jax.Array:
@@ -150,6 +156,19 @@ class PolicyModel(nnx.Module):
         pick = jax.vmap(lambda x, i: x[i])
         u_at = jax.vmap(lambda v, i: v[i[0], i[1], i[2]])(u, idx)
         return jnp.concatenate([pick(x_t, tok), pick(x_next, tok), u_at], -1).astype(jnp.float32)
+
+
+def _aux_head(cfg: PolicyConfig, rngs: nnx.Rngs):
+    """The joint 3D branch of ``cfg.aux`` (None for 'none')."""
+    if cfg.aux == "manigaussian":
+        from gem3d_jax.policy.aux_manigaussian import ManiGaussianAux
+
+        return ManiGaussianAux(cfg, rngs=rngs)
+    if cfg.aux == "gnfactor":
+        from gem3d_jax.policy.aux_gnfactor import GNFactorAux
+
+        return GNFactorAux(cfg, rngs=rngs)
+    return None
 
 
 def _check_inputs(cfg: PolicyConfig, rgb, points, valid, proprio, lang_ids, lang_mask) -> None:

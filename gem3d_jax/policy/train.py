@@ -104,7 +104,7 @@ def train(run: PolicyRun, *, progress: bool = True, stop_after: int | None = Non
     mesh = parallel.make_mesh(run.train.devices or None)
     step_fn = parallel.shard_policy_step(ts_lib.make_train_step(graphdef, cfg, teacher), mesh)
 
-    table = data_lib.load_transitions(run.data, tok)
+    table = data_lib.load_transitions(run.data, tok, sup_views=cfg.aux != "none")
     dev = table.device_arrays()
     if teacher is not None and not cfg.augment:
         # no augmentation: each frame's teacher tokens are fixed, so the teacher runs once per frame, not per step
@@ -114,7 +114,8 @@ def train(run: PolicyRun, *, progress: bool = True, stop_after: int | None = Non
             print(f"teacher tokens of {table.frames['rgb'].shape[0]} frames cached in {time.perf_counter() - t0:.1f} s",
                   flush=True)
     N = table.num_transitions
-    batch_fn = jax.jit(lambda ids: data_lib.make_batch(dev, ids, with_next=cfg.uses_teacher))
+    batch_fn = jax.jit(lambda ids: data_lib.make_batch(dev, ids, with_next=cfg.uses_teacher,
+                                                       with_next_sup=cfg.aux == "manigaussian"))
     T, B = run.train.steps, parallel.global_batch_size(run.train.batch_size, mesh)
     data_key = jax.random.fold_in(jax.random.key(run.train.seed), 7)
 
@@ -128,6 +129,7 @@ def train(run: PolicyRun, *, progress: bool = True, stop_after: int | None = Non
         log_every=run.train.log_every, scenes_of=lambda ids: [table.info[int(i)]["episode"] for i in np.asarray(ids)],
         validate=lambda batch, step: ts_lib.validate_batch(batch, cfg),
         postfix=lambda row: {"loss": f"{row['loss']:.3f}", "acc_t": f"{row.get('acc_trans_1vox', 0):.2f}"},
-        desc=f"policy {cfg.distill}", progress=progress, stop_after=stop_after)
+        desc=f"policy {cfg.distill}" + (f" + {cfg.aux}" if cfg.aux != "none" else ""), progress=progress,
+        stop_after=stop_after)
     out.pop("state")
     return out | {"transitions": N}

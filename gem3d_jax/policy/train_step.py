@@ -9,7 +9,8 @@ One step, all inside ``jax.jit`` (one compile):
   3. Teacher (modes 'multi_step' / 'single_step'): the frozen extractor on the same augmented o_t (and o_{t+1}),
      F -> patchify_mean -> reference tokens, under stop_gradient; its state is a separate, non-optimised argument.
   4. Policy forward; loss = w_t CE(trans) + w_r sum_axes CE(rot) + w_g CE(grip) + w_c CE(coll)
-     (or the L2 regression) + lambda(step) * L_distill.
+     (or the L2 regression) + lambda(step) * L_distill [+ aux_weight * L_aux: the joint 3D branch (``cfg.aux``,
+     GNFactor / ManiGaussian) renders d0 into the surround views, whose cameras move with the augmentation].
   5. AdamW (optax), built from the config by :func:`make_optimizer`.
 
 Parallelism: the step is a pure function of (TrainState, batch, key[, teacher_state]); every per-sample operation is
@@ -54,6 +55,14 @@ BATCH_KEYS: dict[str, tuple[tuple[str, ...], str]] = {
     "action_quat": (("B", 4), "float"),            # target orientation, unit quaternion wxyz
     "action_grip": (("B",), "any"),                # gripper open after the keyframe (bool or 0/1)
     "action_coll": (("B",), "any"),                # ignore collisions (bool or 0/1)
+}
+# The joint 3D branch's supervision (cfg.aux != 'none'; V surround views of o_t, and of o_{t+1} for ManiGaussian's
+# dynamics): rgb float32 in [0, 1], the cameras' intrinsics and poses in the world (before augmentation).
+AUX_BATCH_KEYS: dict[str, tuple[tuple[str, ...], str]] = {
+    "sup_rgb": (("B", "V", "Hs", "Ws", 3), "float"),
+    "sup_K": (("B", "V", 3, 3), "float"),
+    "sup_cam2world": (("B", "V", 4, 4), "float"),
+    "next_sup_rgb": (("B", "V", "Hs", "Ws", 3), "float"),
 }
 
 
@@ -109,10 +118,17 @@ def validate_batch(batch: Mapping[str, Any], cfg: PolicyConfig, *, need_next: bo
     """
     need_next = (cfg.uses_teacher and "teacher_tokens" not in batch) if need_next is None else need_next
     sizes: dict[str, int] = {"L": cfg.max_lang_len, "P": cfg.proprio_dim}
-    for name, (shape, kind) in BATCH_KEYS.items():
+    keys = dict(BATCH_KEYS)
+    if cfg.aux != "none":
+        keys.update(AUX_BATCH_KEYS if cfg.aux == "manigaussian" else
+                    {k: v for k, v in AUX_BATCH_KEYS.items() if not k.startswith("next_")})
+    for name, (shape, kind) in keys.items():
         if name not in batch:
-            if name.startswith("next_") and not need_next:
+            if name.startswith("next_") and not need_next and name not in AUX_BATCH_KEYS:
                 continue
+            if name in AUX_BATCH_KEYS:
+                raise KeyError(f"batch is missing {name!r}: aux={cfg.aux!r} needs the surround views of a surround8 "
+                               "collection (python -m experiments.collect --views surround8)")
             raise KeyError(f"batch is missing {name!r} (needs {sorted(BATCH_KEYS)})")
         a = np.asarray(batch[name])
         if a.ndim != len(shape):
@@ -312,6 +328,17 @@ def compute_loss(params, rest, teacher_state, batch: Mapping[str, jax.Array], ke
         else:
             dist = distill_terms(out.z_t, ref)
     loss = metrics["loss_action"] + lam * dist["distill"]
+    if cfg.aux != "none":
+        b = batch["rgb"].shape[0]
+        if cfg.augment:  # the surround cameras move with the scene (T @ cam2world)
+            aug_T = jax.vmap(geo.augmentation_matrix)(aug["yaw"], aug["shift"], aug["pivot"])
+            aug_T = jnp.where(aug["ok"][:, None, None], aug_T, jnp.eye(4, dtype=jnp.float32))
+        else:
+            aug_T = jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (b, 4, 4))
+        # a key of its own (folded in, not split off): the augmentation and dropout draws stay those of PerAct
+        aux = model.aux_head.loss(out.d0, batch, aug_T, jax.random.fold_in(key, 0x3D), step)
+        loss = loss + cfg.aux_weight * aux["aux"]
+        metrics.update(aux)
     metrics.update(dist, loss=loss, distill_lambda=lam, aug_ok=jnp.mean(aug_ok.astype(jnp.float32)))
     return loss, (metrics, new_rest)
 
