@@ -99,6 +99,17 @@ for v in range(9):
     ax[2, v].imshow(np.asarray(obs.seg[v]), cmap="tab20")
 for a in ax.ravel(): a.axis("off")
 ax[0, 0].set_ylabel("rgb"); plt.tight_layout(); plt.show()'''),
+    ("md", "## Another scene\nThe twelve tasks live in nine scenes (`envs.TASK_SCENES`); here the drawer scene of "
+           "`open_drawer`, one reset per variation, from the front camera."),
+    ("code", '''drawer = envs.load("open_drawer")
+front = cameras.named_rig("front", H, W)
+reset_d = jax.jit(drawer.reset)
+fig, ax = plt.subplots(1, drawer.num_variations, figsize=(9, 3))
+for v in range(drawer.num_variations):
+    s = reset_d(jax.random.key(v), v)
+    ax[v].imshow(np.asarray(drawer.render(s, front, H, W).rgb[0])); ax[v].set_title(drawer.instruction(v), fontsize=8)
+    ax[v].axis("off")
+plt.show()'''),
     ("md", "## View shifts\nThe front camera rotated about the robot base: moderate (|a| <= 30 deg) and large "
            "(60-90 deg), as in the paper's evaluation."),
     ("code", '''az = [0.0, 20.0, -30.0, 75.0, -90.0]
