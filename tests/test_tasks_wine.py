@@ -8,6 +8,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -91,6 +92,20 @@ def test_scene_model():
     assert env.scene_xml() == wine.PlaceWine().scene_xml()  # the scene's one task: a deterministic MJCF
     names = {tuple(sorted(m.geom(g).name for g in p)) for p in pairs}
     assert ("palm", "rack_bar0") not in names and ("bottle", "rack_bar0") in names
+    for name in ("rack_bar0", "rack_bar1", "bottle"):  # round bars centre the bottle; no cylinder collides
+        assert m.geom(name).type[0] == mujoco.mjtGeom.mjGEOM_CAPSULE
+
+
+def test_grasp_height_survives_the_oracle_grid():
+    """The expert's grasp (TCP 2 mm above the bottle's axis, z = 3 cm) is a voxel centre at D = 32: the oracle's
+    snapped grasp is within 1 mm of it (8 mm higher at the old 2.5 cm radius, where the oracle dropped bottles)."""
+    from gem3d_jax.policy.agent import OracleAgent
+
+    r = _episodes()
+    k = jax.tree.map(np.asarray, OracleAgent(r["env"], workspace.bounds_array(), 32)._quantise(
+        jax.tree.map(lambda a: jnp.asarray(a)[None], r["kfs"])))
+    assert np.allclose(r["kfs"].pos[:, 1, 2], wine.BOTTLE_R + wine.GRASP_DZ, atol=1e-3)
+    assert np.all(np.abs(k.pos[0, :, 1, 2] - r["kfs"].pos[:, 1, 2]) <= 1e-3)
 
 
 def test_false_at_reset():

@@ -3,16 +3,18 @@ re-implemented).
 
 Scene:
 - a wine rack: a fixture on damped planar joints (``envs.tasks.mjcf.planar_fixture_joints``), a low cradle of two
-  parallel bars (collision boxes 15 cm long along the rack's local x, 2 cm square in section, 5 cm apart
-  between centres, tops 4 cm above the table) on four posts over a base plate (posts and plate visual). The slot
-  is the groove between the bars; its axis is the rack's local x. The bottle rests on the bars' inner top edges
-  with its axis 2 cm above them (``SLOT_Z`` = 6 cm);
-- a wine bottle: a free body (100 g), a capsule (radius 2.5 cm, 15 cm long end to end) along its local x with a
+  parallel round bars (collision capsules of radius 1 cm, 15 cm long end to end along the rack's local x, axes
+  5 cm apart and 3 cm above the table, tops at 4 cm) on four posts over a base plate (posts and plate visual). The
+  slot is the groove between the bars; its axis is the rack's local x. The bottle rests on both bars with its axis
+  3.8 cm from each bar's axis (``SLOT_Z`` = 5.86 cm). Round bars centre the bottle: released with its axis anywhere
+  between the bars' axes (|local y| < 2.5 cm) it rolls into the groove (flat-topped box bars held a bottle released
+  1.9 cm off-centre lying on a bar's top face, MJX);
+- a wine bottle: a free body (100 g), a capsule (radius 2.8 cm, 15.6 cm long end to end) along its local x with a
   visual neck, foil and label; it starts lying on the table (a capsule cannot stand on its round end). Its
   contact is ``GRIP_CONTACT`` with a stiffer impedance (``BOTTLE_CONTACT``).
-Colliding pairs: bottle vs table, both bars, palm, 2 pads; bars vs 2 pads; gripper vs table (13), all capsule-box,
-capsule-plane, box-box or box-plane. Left out: the rack vs the palm (the palm, 3 cm above the TCP, stays 5 cm
-above the bars when the bottle is put in the slot; the pads meet the bars first).
+Colliding pairs: bottle vs table, both bars, palm, 2 pads; bars vs 2 pads; gripper vs table (13), all
+capsule-capsule, capsule-box, capsule-plane or box-plane (no cylinder). Left out: the rack vs the palm (the palm,
+3 cm above the TCP, stays 6 cm above the bars when the bottle is put in the slot; the pads meet the bars first).
 
 One variation, "stack wine bottle" (as in the paper's table). Rack (|x|, |y| <= 0.12 m) and bottle (<= 0.19 m)
 spawn at random positions (centres at least 23 cm apart) and yaws; ``state.info``: ``target`` () zeros.
@@ -20,14 +22,22 @@ Success: the bottle's centre in the slot (rack frame: |local x| <= 3 cm along th
 across it, height SLOT_Z + [-1.2, +1.5] cm), its axis within 15 deg of the slot's axis (either way round), and
 nothing grasped.
 Expert (6 keyframes, ``envs.tasks.expert.pick_and_place``): above the bottle's centre with the TCP x along its
-axis (the pads close across it), grasp with the TCP 3 mm below its axis (fingertips 1.3 cm below it, the palm
-2 mm above the bottle's top: flat pads must hold a round body well below their tips), lift to 0.2 m, carry (same yaw)
-over the slot's centre, turn to the slot's axis while lowering and release 6 mm above the resting height,
-retreat straight up.
+axis (the pads close across it), grasp with the TCP 2 mm above its axis (TCP z = 3 cm: fingertips 8 mm below the
+axis, the palm 4 mm above the bottle's top: flat pads must hold a round body well below their tips), lift to 0.2 m,
+carry over the slot's centre turning to the slot's axis (the smaller turn), lower and release 6 mm above the
+resting height, retreat straight up.
 
 Choices where RLBench and the paper are silent: a one-slot cradle instead of RLBench's multi-slot rack (one
 variation), the bottle lying on the table at the start (a top-down grasp across its body), its size and mass
-(a 300 g, 6 cm bottle gripped at its axis crept 1.3 cm down between the pads in one carry, CPU MuJoCo).
+(a 300 g, 6 cm bottle gripped at its axis crept 1.3 cm down between the pads in one carry, CPU MuJoCo). The
+radius 2.8 cm fixes the grasp: the gripper reaches 4 cm from palm to fingertips, so a lying round body leaves a
+TCP window of a few millimetres (palm clear of its top, tips well below its axis); in MJX a grasp with the TCP
+5 mm above the axis (tips 5 mm below it) dropped or let slip (1.2 cm) the bottle in most carries, one 2 mm above
+held it in all. At radius 2.8 cm that good grasp is at TCP z = 3 cm, a voxel centre of the policy's D = 32 grid
+(2 cm voxels of SCENE_BOUNDS, z from -0.04 m), so the oracle agent (keyframes snapped to voxel centres) grasps
+exactly as the expert; at radius 2.5 cm the snapped grasp was 8 mm higher than the expert's and the oracle
+succeeded 21/32 (the expert 32/32). The turn onto the slot's axis happens during the carry, not while lowering
+(a turn while lowering left one oracle bottle lying 16 deg across the slot, MJX).
 """
 
 from __future__ import annotations
@@ -46,16 +56,18 @@ from envs.world import KeyframeAction, State
 from gem3d_jax.geometry.quaternion import quat_yaw
 
 ALONG_X = (0.70710678, 0, 0.70710678, 0)  # turns a capsule's z axis onto x
-BOTTLE_R = 0.025
-BOTTLE_HALF = 0.05  # half length of the capsule's cylindrical part (16 cm end to end)
+BOTTLE_R = 0.028
+BOTTLE_HALF = 0.05  # half length of the capsule's cylindrical part (15.6 cm end to end)
 BOTTLE_MASS = 0.1
-BAR_HALF = (0.075, 0.01, 0.01)
-BAR_Y = 0.025  # bar centres at local y = +-BAR_Y
+BAR_R = 0.01  # the bars: capsules of radius 1 cm along the rack's local x, 15 cm end to end
+BAR_HALF = 0.065  # half length of a bar's cylindrical part
+BAR_Y = 0.025  # bar axes at local y = +-BAR_Y
 BAR_TOP = 0.04
-_EDGE = BAR_Y - BAR_HALF[1]  # the bars' inner top edges at |y| = 1.8 cm
-SLOT_Z = BAR_TOP + float(np.sqrt(BOTTLE_R**2 - _EDGE**2))  # bottle axis height resting in the slot (0.064 m)
+BAR_Z = BAR_TOP - BAR_R  # bar axes 3 cm above the table
+# bottle axis height resting on both bars (0.0586 m): its axis 3.8 cm (BOTTLE_R + BAR_R) from each bar's axis
+SLOT_Z = BAR_Z + float(np.sqrt((BOTTLE_R + BAR_R) ** 2 - BAR_Y**2))
 LIFT_Z = 0.20
-GRASP_DZ = -0.003  # TCP below the bottle's axis at the grasp (the palm clears its top by 2 mm)
+GRASP_DZ = 0.002  # TCP above the bottle's axis at the grasp (z = 3 cm: the palm clears its top by 4 mm)
 DROP_DZ = 0.006
 
 REGION_HALF = (0.03, 0.012)
@@ -71,14 +83,14 @@ class WineScene(TaskEnv):
 
     def add_scene(self, b: S.SceneBuilder) -> None:
         wood, metal = (0.55, 0.38, 0.22, 1), (0.35, 0.33, 0.32, 1)
-        bx, _, bz = BAR_HALF
+        bx = BAR_HALF + BAR_R
         bars, posts = [], []
         for k, sy in enumerate((1.0, -1.0)):
             y = sy * BAR_Y
-            bars.append(S.geom(f"rack_bar{k}", "box", BAR_HALF, pos=(0, y, BAR_TOP - bz), rgba=wood,
-                               category=S.FIXTURE))
+            bars.append(S.geom(f"rack_bar{k}", "capsule", (BAR_R, BAR_HALF), pos=(0, y, BAR_Z), quat=ALONG_X,
+                               rgba=wood, category=S.FIXTURE))
             for j, sx in enumerate((1.0, -1.0)):
-                ph = (BAR_TOP - 2 * bz - 0.006) / 2
+                ph = (BAR_TOP - 2 * BAR_R - 0.006) / 2
                 posts.append(S.visual(f"rack_post{k}{j}", "box", (0.008, 0.008, ph),
                                       pos=(sx * (bx - 0.01), y, 0.006 + ph), rgba=wood))
         b.add_body(
@@ -163,4 +175,4 @@ class PlaceWine(WineScene):
         p_yaw = g_yaw + fold_yaw(s_yaw - g_yaw)  # the smaller turn onto the slot's axis
         grasp_z = pos[2] + GRASP_DZ
         place_z = SLOT_Z + GRASP_DZ + DROP_DZ
-        return pick_and_place(pos[:2], grasp_z, g_yaw, c, place_z, p_yaw, lift_z=LIFT_Z, transport_yaw=g_yaw)
+        return pick_and_place(pos[:2], grasp_z, g_yaw, c, place_z, p_yaw, lift_z=LIFT_Z)
