@@ -24,11 +24,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs import cameras, cpu_reference, rollout, scene, tasks, workspace
+from envs import cameras, cpu_reference, rollout, scene, tasks
 from envs.tasks.base import TaskEnv
 from envs.tasks.expert import random_keyframes
 from envs.tasks.layout import COLOUR_NAMES, COLOUR_RGB, SPAWN_HALF
 from envs.world import ControlAction, KeyframeAction
+from _task_checks import assert_keyframes_well_formed
 
 N_EXPERT = 6
 ROW_WRONG, ROW_HOLD = 6, 7
@@ -227,19 +228,7 @@ def test_expert_keyframes_well_formed(name):
     with a gripper change), and the expected static length K."""
     r = _rollout(name)
     k = r["expert"]
-    lo, hi = workspace.bounds_array()
-    assert np.all(k.pos >= lo - 1e-6) and np.all(k.pos <= hi + 1e-6)
-    assert np.allclose(np.linalg.norm(k.quat, axis=-1), 1, atol=1e-5) and np.all(k.quat[..., 0] >= -1e-7)
-    home_p = np.broadcast_to(np.asarray(scene.HOME_POS, np.float32), k.pos[:, :1].shape)
-    home_q = np.broadcast_to(np.asarray(scene.DOWN_QUAT, np.float32), k.quat[:, :1].shape)
-    p = np.concatenate([home_p, k.pos], 1)
-    q = np.concatenate([home_q, k.quat], 1)
-    g = np.concatenate([np.ones_like(k.gripper_open[:, :1]), k.gripper_open], 1)
-    dist = np.linalg.norm(np.diff(p, axis=1), axis=-1)
-    ang = 2 * np.arccos(np.clip(np.abs(np.sum(q[:, 1:] * q[:, :-1], -1)), 0, 1))
-    moved = (dist >= 0.02) | (ang >= np.deg2rad(10))
-    changed = g[:, 1:] != g[:, :-1]
-    assert np.all(moved | (changed & (dist < 1e-6) & (ang < 1e-3))), (dist, np.rad2deg(ang), changed)
+    g = assert_keyframes_well_formed(k)
 
 
 # ---------------------------------------------------------------------------------------------- smoke

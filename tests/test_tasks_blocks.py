@@ -16,10 +16,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from envs import cpu_reference, rollout, scene, tasks, workspace
+from envs import cpu_reference, rollout, scene, tasks
 from envs.tasks import blocks
 from envs.tasks.expert import random_keyframes
 from envs.world import KeyframeAction
+from _task_checks import assert_keyframes_well_formed
 
 NAME = "stack_blocks"
 EXPERT_VARS = (0, 25, 47)
@@ -141,20 +142,8 @@ def test_expert_keyframes_well_formed():
     gripper change); unused pick-and-place slots hover with the gripper open."""
     r = _results()
     k = r["kfs"]
-    lo, hi = workspace.bounds_array()
     assert k.pos.shape == (6, 24, 3)
-    assert np.all(k.pos >= lo - 1e-6) and np.all(k.pos <= hi + 1e-6)
-    assert np.allclose(np.linalg.norm(k.quat, axis=-1), 1, atol=1e-5) and np.all(k.quat[..., 0] >= -1e-7)
-    home_p = np.broadcast_to(np.asarray(scene.HOME_POS, np.float32), k.pos[:, :1].shape)
-    home_q = np.broadcast_to(np.asarray(scene.DOWN_QUAT, np.float32), k.quat[:, :1].shape)
-    p = np.concatenate([home_p, k.pos], 1)
-    q = np.concatenate([home_q, k.quat], 1)
-    g = np.concatenate([np.ones_like(k.gripper_open[:, :1]), k.gripper_open], 1)
-    dist = np.linalg.norm(np.diff(p, axis=1), axis=-1)
-    ang = 2 * np.arccos(np.clip(np.abs(np.sum(q[:, 1:] * q[:, :-1], -1)), 0, 1))
-    moved = (dist >= 0.02) | (ang >= np.deg2rad(10))
-    changed = g[:, 1:] != g[:, :-1]
-    assert np.all(moved | (changed & (dist < 1e-6) & (ang < 1e-3))), (dist, np.rad2deg(ang), changed)
+    g = assert_keyframes_well_formed(k)
     # closes: one per stacked block (count 2, 3, 4), all open in the hover slots
     closes = (g[:, 1:] < g[:, :-1]).sum(1)
     assert closes[:3].tolist() == [2, 3, 4]

@@ -15,11 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import cpu_reference, rollout, scene, tasks, workspace
+from envs import cpu_reference, rollout, scene, tasks
 from envs.tasks import safe
 from envs.tasks.base import TaskEnv
 from envs.tasks.expert import random_keyframes
 from envs.world import KeyframeAction
+from _task_checks import assert_keyframes_well_formed
 
 NAMES = ("put_money_in_safe", "take_money_out_safe")
 N_EXPERT = 3
@@ -181,16 +182,4 @@ def test_expert_keyframes_well_formed(name):
     r = _episodes(name)
     k = r["expert"]
     assert k.pos.shape == (N_EXPERT + 3, r["env"].num_expert_keyframes, 3)
-    lo, hi = workspace.bounds_array()
-    assert np.all(k.pos >= lo - 1e-6) and np.all(k.pos <= hi + 1e-6)
-    assert np.allclose(np.linalg.norm(k.quat, axis=-1), 1, atol=1e-5) and np.all(k.quat[..., 0] >= -1e-7)
-    home_p = np.broadcast_to(np.asarray(scene.HOME_POS, np.float32), k.pos[:, :1].shape)
-    home_q = np.broadcast_to(np.asarray(scene.DOWN_QUAT, np.float32), k.quat[:, :1].shape)
-    p = np.concatenate([home_p, k.pos], 1)
-    q = np.concatenate([home_q, k.quat], 1)
-    g = np.concatenate([np.ones_like(k.gripper_open[:, :1]), k.gripper_open], 1)
-    dist = np.linalg.norm(np.diff(p, axis=1), axis=-1)
-    ang = 2 * np.arccos(np.clip(np.abs(np.sum(q[:, 1:] * q[:, :-1], -1)), 0, 1))
-    moved = (dist >= 0.02) | (ang >= np.deg2rad(10))
-    changed = g[:, 1:] != g[:, :-1]
-    assert np.all(moved | (changed & (dist < 1e-6) & (ang < 1e-3))), (dist, np.rad2deg(ang), changed)
+    g = assert_keyframes_well_formed(k)
