@@ -25,3 +25,15 @@ def assert_keyframes_well_formed(k) -> np.ndarray:
     changed = g[:, 1:] != g[:, :-1]
     assert np.all(moved | (changed & (dist < 1e-6) & (ang < 1e-3))), (dist, np.rad2deg(ang), changed)
     return g
+
+
+def assert_scene_model(m) -> list:
+    """A task scene's MuJoCo model obeys the MJX budget: every colliding pair in MJX-JAX's collision table (1 to 24
+    pairs), meshes of <= 24 vertices, the tasks' impratio. Returns the colliding pairs."""
+    from envs.tasks.base import TaskEnv
+
+    pairs = scene.check_collision_pairs(m)
+    assert 0 < len(pairs) <= 24
+    assert all(m.mesh_vertnum[i] <= 24 for i in range(m.nmesh))
+    assert m.opt.impratio == TaskEnv.impratio
+    return pairs

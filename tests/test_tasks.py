@@ -24,12 +24,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs import cameras, cpu_reference, rollout, scene, tasks
+from envs import cameras, cpu_reference, rollout, tasks
 from envs.tasks.base import TaskEnv
 from envs.tasks.expert import random_keyframes
 from envs.tasks.layout import COLOUR_NAMES, COLOUR_RGB, SPAWN_HALF
 from envs.world import ControlAction, KeyframeAction
-from _task_checks import assert_keyframes_well_formed
+from _task_checks import assert_keyframes_well_formed, assert_scene_model
 
 N_EXPERT = 6
 ROW_WRONG, ROW_HOLD = 6, 7
@@ -100,11 +100,7 @@ def test_scene_models(scene_name):
     xml = [e.scene_xml() for e in envs_]
     assert all(x == xml[0] for x in xml)
     m = envs_[0].mj_model
-    pairs = scene.check_collision_pairs(m)
-    assert 0 < len(pairs) <= 24
-    for i in range(m.nmesh):
-        assert m.mesh_vertnum[i] <= 24
-    assert m.opt.impratio == TaskEnv.impratio
+    pairs = assert_scene_model(m)
 
 
 # ---------------------------------------------------------------------------------------------- rollouts

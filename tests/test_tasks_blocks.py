@@ -16,11 +16,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from envs import cpu_reference, rollout, scene, tasks
+from envs import cpu_reference, rollout, tasks
 from envs.tasks import blocks
 from envs.tasks.expert import random_keyframes
 from envs.world import KeyframeAction
-from _task_checks import assert_keyframes_well_formed
+from _task_checks import assert_keyframes_well_formed, assert_scene_model
 
 NAME = "stack_blocks"
 EXPERT_VARS = (0, 25, 47)
@@ -84,10 +84,8 @@ def test_instructions_and_variations():
 def test_scene_model():
     env = tasks.load(NAME)
     m = env.mj_model
-    pairs = scene.check_collision_pairs(m)
-    assert 0 < len(pairs) == 24
-    for i in range(m.nmesh):
-        assert m.mesh_vertnum[i] <= 24
+    pairs = assert_scene_model(m)
+    assert len(pairs) == 24
     xml = env.scene_xml()  # the scene's one task: its MJCF is deterministic and is the model's
     assert xml == env.scene_xml()
     m2 = mujoco.MjModel.from_xml_string(xml)

@@ -19,6 +19,7 @@ from envs import cpu_reference, rollout, scene, tasks, workspace
 from envs.tasks import drawer
 from envs.tasks.expert import random_keyframes
 from envs.world import KeyframeAction
+from _task_checks import assert_scene_model
 
 NAME = "open_drawer"
 ROW_WRONG, ROW_HOLD, ROW_RANDOM = 3, 4, 5
@@ -94,10 +95,8 @@ def test_scene_model():
     handle bars the gripper can hold (>= 1.5 cm) at reachable heights inside the spawn square."""
     env = _env()
     m = env.mj_model
-    pairs = scene.check_collision_pairs(m)
-    assert 0 < len(pairs) <= 24 and len(pairs) == 12
-    for i in range(m.nmesh):
-        assert m.mesh_vertnum[i] <= 24
+    pairs = assert_scene_model(m)
+    assert len(pairs) == 12
     assert env.scene_xml() == drawer.OpenDrawer.scene_xml(env)  # tasks of the scene build one MJCF
     assert m.opt.impratio == drawer.OpenDrawer.impratio
     assert min(2 * drawer.BAR_HALF[0], 2 * drawer.BAR_HALF[2]) >= 0.015

@@ -13,9 +13,9 @@ import pytest
 
 from envs import cpu_reference, rollout, scene, tasks, workspace
 from envs.tasks import plants
-from envs.tasks.base import TaskEnv
 from envs.tasks.expert import random_keyframes
 from envs.world import KeyframeAction
+from _task_checks import assert_scene_model
 
 NAME = "water_plants"
 EXPERT_SEEDS = (0, 1, 2)  # rows of the batch
@@ -93,10 +93,7 @@ def test_instructions():
 def test_scene_model():
     env = _env()
     m = env.mj_model
-    pairs = scene.check_collision_pairs(m)
-    assert 0 < len(pairs) <= 24
-    assert all(m.mesh_vertnum[i] <= 24 for i in range(m.nmesh))
-    assert m.opt.impratio == TaskEnv.impratio
+    pairs = assert_scene_model(m)
     assert env.scene_xml() == plants.WaterPlants().scene_xml()  # the scene's one task: a deterministic MJCF
     names = {tuple(sorted(m.geom(g).name for g in p)) for p in pairs}
     assert ("can_handle", "table_top") not in names and ("can_spout", "palm") not in names

@@ -17,10 +17,9 @@ import pytest
 
 from envs import cpu_reference, rollout, scene, tasks
 from envs.tasks import safe
-from envs.tasks.base import TaskEnv
 from envs.tasks.expert import random_keyframes
 from envs.world import KeyframeAction
-from _task_checks import assert_keyframes_well_formed
+from _task_checks import assert_keyframes_well_formed, assert_scene_model
 
 NAMES = ("put_money_in_safe", "take_money_out_safe")
 N_EXPERT = 3
@@ -105,11 +104,7 @@ def test_scene_model():
     envs_ = [tasks.load(n) for n in NAMES]
     assert envs_[0].scene_xml() == envs_[1].scene_xml()
     m = envs_[0].mj_model
-    pairs = scene.check_collision_pairs(m)
-    assert 0 < len(pairs) <= 24
-    for i in range(m.nmesh):
-        assert m.mesh_vertnum[i] <= 24
-    assert m.opt.impratio == TaskEnv.impratio
+    pairs = assert_scene_model(m)
     assert safe.ROOF_Z + safe.SLAB <= 0.45 and 2 * safe.NOTES_HALF[2] >= 0.015
     # the compartments fit the gripper holding the notes (palm top 7 cm above the TCP)
     assert safe.ENTRY_DZ + 0.07 < safe.GAP and safe.ENTRY_DZ - 0.01 > 2 * safe.NOTES_HALF[2]

@@ -14,8 +14,8 @@ import pytest
 
 from envs import cpu_reference, rollout, scene, tasks, workspace
 from envs.tasks import wine
-from envs.tasks.base import TaskEnv
 from envs.tasks.expert import random_keyframes
+from _task_checks import assert_scene_model
 
 NAME = "place_wine_at_rack_location"
 EXPERT_ROWS = (0, 1, 2)
@@ -85,10 +85,7 @@ def test_instructions():
 def test_scene_model():
     env = _env()
     m = env.mj_model
-    pairs = scene.check_collision_pairs(m)
-    assert 0 < len(pairs) <= 24
-    assert all(m.mesh_vertnum[i] <= 24 for i in range(m.nmesh))
-    assert m.opt.impratio == TaskEnv.impratio
+    pairs = assert_scene_model(m)
     assert env.scene_xml() == wine.PlaceWine().scene_xml()  # the scene's one task: a deterministic MJCF
     names = {tuple(sorted(m.geom(g).name for g in p)) for p in pairs}
     assert ("palm", "rack_bar0") not in names and ("bottle", "rack_bar0") in names
