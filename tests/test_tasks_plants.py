@@ -11,11 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import cpu_reference, rollout, scene, tasks, workspace
+from envs import cpu_reference, rollout, tasks
 from envs.tasks import plants
 from envs.tasks.expert import random_keyframes
 from envs.world import KeyframeAction
-from _task_checks import assert_scene_model
+from _task_checks import assert_keyframes_well_formed, assert_scene_model
 
 NAME = "water_plants"
 EXPERT_SEEDS = (0, 1, 2)  # rows of the batch
@@ -133,24 +133,12 @@ def test_random_keyframes_do_not_succeed():
 
 def test_expert_keyframes_well_formed():
     r = _episodes()
-    lo, hi = workspace.bounds_array()
-    K = r["env"].num_expert_keyframes
-    for i in range(B):
-        k = _row(r["kfs"], i)
-        assert k.pos.shape == (K, 3)
-        assert np.all(k.pos >= lo - 1e-6) and np.all(k.pos <= hi + 1e-6)
-        assert np.allclose(np.linalg.norm(k.quat, axis=-1), 1, atol=1e-5) and np.all(k.quat[:, 0] >= -1e-7)
-        p = np.concatenate([np.asarray(scene.HOME_POS, np.float32)[None], k.pos])
-        q = np.concatenate([np.asarray(scene.DOWN_QUAT, np.float32)[None], k.quat])
-        g = np.concatenate([[True], k.gripper_open])
-        dist = np.linalg.norm(np.diff(p, axis=0), axis=-1)
-        ang = 2 * np.arccos(np.clip(np.abs(np.sum(q[1:] * q[:-1], -1)), 0, 1))
-        moved = (dist >= 0.02) | (ang >= np.deg2rad(10))
-        changed = g[1:] != g[:-1]
-        assert np.all(moved | (changed & (dist < 1e-6) & (ang < 1e-3))), (dist, np.rad2deg(ang))
-        # the pour keyframe: tilted by 60 deg from the top-down grasp (a non-top-down orientation)
-        tilt = 2 * np.arccos(np.clip(abs(np.dot(k.quat[POUR_KF], k.quat[POUR_KF - 1])), 0, 1))
-        assert abs(np.rad2deg(tilt) - 60) < 0.05
+    k = jax.tree.map(np.asarray, r["kfs"])
+    assert k.pos.shape == (B, r["env"].num_expert_keyframes, 3)
+    assert_keyframes_well_formed(k)
+    # the pour keyframe: tilted by 60 deg from the top-down grasp (a non-top-down orientation)
+    tilt = 2 * np.arccos(np.clip(np.abs(np.sum(k.quat[:, POUR_KF] * k.quat[:, POUR_KF - 1], -1)), 0, 1))
+    assert np.all(np.abs(np.rad2deg(tilt) - 60) < 0.05)
 
 
 def test_after_keyframe_ors_the_pour_into_info():
