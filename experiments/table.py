@@ -64,6 +64,7 @@ import json
 import math
 import os
 import re
+import statistics
 import subprocess
 import sys
 import time
@@ -308,7 +309,11 @@ class Budget:
         return same or rs
 
     def estimate(self, kind: str, **ctx) -> float | None:
-        """Seconds the next unit of ``kind`` should take, conservatively (the slowest rate seen); None if unknown.
+        """Seconds the next unit of ``kind`` should take (the median rate seen); None if unknown.
+
+        The median, not the slowest: the first unit of a call also pays the process's start and the cold compiles,
+        and planning every later unit at that cost left half of each 10-minute GPU call unused (measured: 356 s
+        planned for a policy and its evaluations that took 100-150 s).
 
         eval: rate per episode-keyframe of the warm evaluations (of the same episode count, when there are some),
         plus the largest compile overhead seen when this one is cold (its env or checkpoint not yet loaded in this process); policy: seconds per training step;
@@ -316,10 +321,10 @@ class Budget:
         done = self._done(kind)
         if kind == "teacher":
             ws = [r["wall_s"] for r in done if r.get("teacher") == ctx.get("teacher")] or [r["wall_s"] for r in done]
-            return max(ws) if ws else None
+            return statistics.median(ws) if ws else None
         if kind == "policy":
             rs = [r["wall_s"] / max(r["train_steps"], 1) for r in done if not r.get("adopted") and r.get("train_steps")]
-            return max(rs) * ctx["steps"] if rs else None
+            return statistics.median(rs) * ctx["steps"] if rs else None
         if kind == "eval":
             work = lambda r: max(r["episodes"] * r["max_keyframes"], 1)  # noqa: E731
             warm = [r for r in done if not r.get("cold")]
@@ -329,8 +334,8 @@ class Budget:
                 return None
             # batched episodes cost less each: rate from units of the same size when there are any
             pool = [r for r in pool if r["episodes"] == ctx["episodes"]] or pool
-            rate = max(r["wall_s"] / work(r) for r in pool)
-            over = max([r["wall_s"] - rate * work(r) for r in cold] + [0.0]) if warm else 0.0
+            rate = statistics.median(r["wall_s"] / work(r) for r in pool)
+            over = statistics.median([max(r["wall_s"] - rate * work(r), 0.0) for r in cold] or [0.0]) if warm else 0.0
             return rate * ctx["episodes"] * ctx["max_keyframes"] + (over if ctx.get("cold") else 0.0)
         raise KeyError(kind)
 
