@@ -63,6 +63,10 @@ class GLRenderer:
         validate_resolution(height, width)
         self.model = model
         self.height, self.width = int(height), int(width)
+        if not hasattr(mujoco, "Renderer"):  # mujoco imports without it when its GL bindings fail to (e.g. no PyOpenGL)
+            raise RuntimeError("mujoco.Renderer is missing: MuJoCo's OpenGL renderer could not be imported (it needs "
+                               "PyOpenGL and an EGL/OSMesa/GLFW library for MUJOCO_GL="
+                               f"{os.environ.get('MUJOCO_GL', '')!r})")
         self._r = mujoco.Renderer(model, self.height, self.width)
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FREE

@@ -68,7 +68,7 @@ def _ray_coefficients(K: jax.Array, c2w: jax.Array) -> jax.Array:
         jnp.stack([zero, 1.0 / fy, -cy / fy], -1),
         jnp.stack([zero, zero, one], -1),
     ], -2)
-    return Rc @ Kinv
+    return jnp.matmul(Rc, Kinv, precision=jax.lax.Precision.HIGHEST)  # full f32 on GPU too (no TF32)
 
 
 def render_scene(scene: CompiledScene, geom_xpos, geom_xmat, K, c2w, light_xpos, light_xdir, geom_rgba=None, *,

@@ -29,6 +29,10 @@ import numpy as np
 
 from envs.render.scene import BOX, CAPSULE, CYLINDER, ELLIPSOID, MESH, PLANE, SPHERE, CompiledScene
 
+# Full f32 for every contraction: on GPU, XLA runs f32 dots in TF32 (10-bit mantissa) by default, which moved
+# depths by up to 0.9 mm at 1 m on an H100 (tests/test_render: exact up to the depth key otherwise).
+_HI = jax.lax.Precision.HIGHEST
+
 f32, i32 = jnp.float32, jnp.int32
 
 
@@ -107,7 +111,7 @@ def _hit_plane(px, o, Mg, p, base):
 
 
 def _hit_sphere(px, o, Mg, p, base):
-    bcoef = jnp.einsum("vik,vi->vk", Mg, o)  # b = o . d
+    bcoef = jnp.einsum("vik,vi->vk", Mg, o, precision=_HI)  # b = o . d
     b = lin(px, bcoef)
     aw = _sq_norm_dir(px)
     disc = b * b - aw * c3(jnp.sum(o * o, -1) - p[0] * p[0])
@@ -203,8 +207,8 @@ def _hit_capsule(px, o, Mg, p, base):
 
 def _hit_mesh(px, o, Mg, p, base):
     # p (F, 4): planes n . x <= h in the geom frame. Entry = the last entering plane, exit = the first leaving one.
-    Mn = jnp.einsum("fi,vik->vfk", p[:, :3], Mg)  # denominator coefficients (V,F,3)
-    num = p[None, :, 3] - jnp.einsum("fi,vi->vf", p[:, :3], o)  # (V,F)
+    Mn = jnp.einsum("fi,vik->vfk", p[:, :3], Mg, precision=_HI)  # denominator coefficients (V,F,3)
+    num = p[None, :, 3] - jnp.einsum("fi,vi->vf", p[:, :3], o, precision=_HI)  # (V,F)
     tn_key, tf = None, None
     for f in range(p.shape[0]):
         den = lin(px, Mn[:, f])
@@ -228,8 +232,8 @@ def nearest_keys(scene: CompiledScene, pg: jax.Array, Rg: jax.Array, eye: jax.Ar
     pg (G, 3) world centres and Rg (G, 3, 3) world rotations (columns = geom axes) of the visible geoms in slot
     order; eye (V, 3) camera centres."""
     # Per (geom, view): ray origin in the geom frame and local direction coefficients.
-    ol = jnp.einsum("gji,vgj->gvi", Rg, eye[:, None, :] - pg[None])  # (G,V,3)
-    M = jnp.einsum("gji,vjk->gvik", Rg, px.Q)  # (G,V,3,3): local dir_i = M[i,0] u + M[i,1] v + M[i,2]
+    ol = jnp.einsum("gji,vgj->gvi", Rg, eye[:, None, :] - pg[None], precision=_HI)  # (G,V,3)
+    M = jnp.einsum("gji,vjk->gvik", Rg, px.Q, precision=_HI)  # (G,V,3,3): local dir_i = M[i,0] u + M[i,1] v + M[i,2]
     V, H, W = eye.shape[0], px.vv.shape[1], px.uu.shape[2]
     key = jnp.full((V, H, W), px.miss_key, i32)
     for s in range(len(scene.geom_ids)):  # static loop: XLA fuses the whole chain of min()s into one loop kernel

@@ -16,6 +16,10 @@ import numpy as np
 
 from envs.render.scene import CompiledScene
 
+# Full f32 for every contraction: on GPU, XLA runs f32 dots in TF32 (10-bit mantissa) by default, which moved
+# depths by up to 0.9 mm at 1 m on an H100 (tests/test_render: exact up to the depth key otherwise).
+_HI = jax.lax.Precision.HIGHEST
+
 f32 = jnp.float32
 
 
@@ -26,8 +30,8 @@ def primitive_table(scene: CompiledScene, pg: jax.Array, Rg: jax.Array, geom_rgb
     pg (G, 3), Rg (G, 3, 3): the visible geoms' world poses in slot order; geom_rgba: optional (ngeom, 4) per-scene
     colours replacing the model's rgb."""
     Rp, cp = Rg[scene.prim_slot], pg[scene.prim_slot]
-    Mw = jnp.einsum("pij,pjk,plk->pil", Rp, jnp.asarray(scene.prim_M, f32), Rp)
-    n0w = jnp.einsum("pij,pj->pi", Rp, jnp.asarray(scene.prim_n0, f32))
+    Mw = jnp.einsum("pij,pjk,plk->pil", Rp, jnp.asarray(scene.prim_M, f32), Rp, precision=_HI)
+    n0w = jnp.einsum("pij,pj->pi", Rp, jnp.asarray(scene.prim_n0, f32), precision=_HI)
     Msym = jnp.stack([Mw[:, 0, 0], Mw[:, 0, 1], Mw[:, 0, 2], Mw[:, 1, 1], Mw[:, 1, 2], Mw[:, 2, 2]], -1)
     static = jnp.asarray(scene.prim_static)
     if geom_rgba is not None:  # per-scene colours: columns 1:4 of the static table are the primitives' rgb
