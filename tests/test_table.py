@@ -327,6 +327,30 @@ def _check_averages(summ, md):
             assert abs(avg - sum(shown) / len(shown)) <= 0.1, (m, sh, cells, avg)
 
 
+
+COMMITTED = sorted(p[:-5] for p in os.listdir(os.path.join(os.path.dirname(__file__), "..", "results"))
+                   if p.startswith("viewshift_") and p.endswith(".json"))
+
+
+@pytest.mark.parametrize("name", COMMITTED)
+def test_committed_tables_are_consistent(name):
+    """The results tables in results/ (made on other machines): averages, drops and the markdown agree with the
+    stored cells, every cell's successes match its episode count, and the CSV holds one row per reported unit."""
+    base = os.path.join(os.path.dirname(__file__), "..", "results", name)
+    summ = json.load(open(base + ".json"))
+    _check_averages(summ, open(base + ".md").read())
+    n = 0
+    for m in summ["methods"]:
+        for t in summ["tasks"]:
+            for sh, c in summ["cells"][m][t].items():
+                for v in c["per_seed"].values():
+                    assert v["success"] == pytest.approx(100.0 * v["k"] / v["episodes"], abs=1e-9)
+                    assert v["ci_low"] <= v["success"] <= v["ci_high"]
+                    n += 1
+    with open(base + ".csv") as f:
+        rows = [r for r in csv.DictReader(f) if r.get("split", "report") == "report"]
+    assert len(rows) == n > 0
+
 # The figures as issue 16 gives them (verbatim), parsed independently of experiments/table.py.
 ISSUE_FIGURES = """
 Train view (Table 1), tasks close_jar / meat_off_grill / turn_tap / phone_on_base / open_jar / meat_on_grill:
