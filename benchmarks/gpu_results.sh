@@ -27,9 +27,8 @@
 #
 # Per call: wheels (~15 s); the teachers the methods need, if their exports are missing (pretraining data of the
 # four scenes collected in parallel, the GEM3D and ManiGaussian-style teachers trained side by side, each under a
-# timeout); then `python -m experiments.table` with the time left as --budget-s. Nothing of this has been timed on a
-# GPU yet: the first calls' timeline.txt gives the figures (the table also records every unit's wall time and uses
-# them to plan the next call). Policy training and evaluation compile once per call and process; the seeds of a
+# timeout); then `python -m experiments.table` with the time left as --budget-s (the table records every unit's wall
+# time and plans the next call's units at the median cost seen). Policy training and evaluation compile once per call and process; the seeds of a
 # method reuse the compiled programs through JAX's persistent cache ($JAX_COMPILATION_CACHE_DIR, not carried).
 #
 # Knobs: PRESET (default), PROTOCOL (single_task), TASKS (the paper's six), METHODS (gem3d,peract; 'all'), SEEDS (0),
@@ -41,7 +40,10 @@
 # PRESET=tiny TASKS=meat_on_grill METHODS=peract,gem3d STEPS=20 EPISODES=4 VAL_EPISODES=4 MAX_KEYFRAMES=2, then
 # 1) SEEDS=0 BUDGET=580 PRETRAIN_ARGS="--train.steps 10": teacher, 2 policies, 10 evaluations, complete in 330 s;
 # 2) SEEDS=0,1 BUDGET=200: peract seed 1 done, stopped before gem3d seed 1 (estimated 137 s, 69 s left);
-# 3) SEEDS=0,1 BUDGET=300: gem3d seed 1, complete; state.tar 0.7 MiB each time. Not yet run on a GPU.
+# 3) SEEDS=0,1 BUDGET=300: gem3d seed 1, complete; state.tar 0.7 MiB each time.
+# On an H100 (2026-12-22): PRESET=small, the six tasks, METHODS=gem3d,peract, SEEDS=0 in five calls (227, 276, 270,
+# 481 and 187 s; the first with TEACHER_BG=1 trained the small teacher in 129 s beside the first policy), state.tar
+# 0.8-1.9 MiB; results/viewshift_small.* and benchmarks/BENCHMARKS.md section 7.
 set -u
 PRESET=${PRESET:-default}
 PROTOCOL=${PROTOCOL:-single_task}
