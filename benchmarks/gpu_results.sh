@@ -43,7 +43,9 @@
 # 3) SEEDS=0,1 BUDGET=300: gem3d seed 1, complete; state.tar 0.7 MiB each time.
 # On an H100 (2026-12-22): PRESET=small, the six tasks, METHODS=gem3d,peract, SEEDS=0 in five calls (227, 276, 270,
 # 481 and 187 s; the first with TEACHER_BG=1 trained the small teacher in 129 s beside the first policy), state.tar
-# 0.8-1.9 MiB; results/viewshift_small.* and benchmarks/BENCHMARKS.md section 7.
+# 0.8-1.9 MiB; results/viewshift_small.* and benchmarks/BENCHMARKS.md section 7. That run's last state.tar is
+# committed as results/gpu_state/viewshift_small.tar (units, the small teacher's export, the policies' curves): to
+# extend that table on a later day (e.g. SEEDS=0,1,2), start from it: cp results/gpu_state/viewshift_small.tar gpu_state/state.tar
 set -u
 PRESET=${PRESET:-default}
 PROTOCOL=${PROTOCOL:-single_task}
