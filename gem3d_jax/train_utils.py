@@ -10,7 +10,7 @@ import json
 import math
 import os
 import time
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -92,6 +92,22 @@ def replicated(mesh: Mesh) -> NamedSharding:
 # XLA:CPU spends most of a small train step's compile time in LLVM's optimisation passes; at level 0 (and without
 # the fusion emitters) our tiny steps compile ~5x faster for a small run-time cost (measured, README "Benchmarks").
 CPU_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+
+
+def build_module(ctor: Callable[[], Any]) -> Any:
+    """``ctor()`` (an ``nnx.Module``), its initialisers run as one compiled program.
+
+    Eager construction runs (and on a cold cache compiles) one small program per parameter shape: the tiny GEM3D
+    teacher's 84 initialisers took 75 s on 2 CPU cores, 70 s of it XLA compiling truncated normals; built inside
+    one ``jax.jit`` at the fast-compile level it takes 17 s (measured 2026-12-22). The draws are the same keys and
+    ops, so the parameters equal the eager ones up to float rounding (7e-9 measured), not bit for bit.
+    """
+    from flax import nnx
+
+    graphdef, _ = nnx.split(nnx.eval_shape(ctor))
+    opts = dict(CPU_FAST_COMPILE) if jax.default_backend() == "cpu" else None
+    state = jax.jit(lambda: nnx.state(ctor()), compiler_options=opts)()
+    return nnx.merge(graphdef, state)
 
 
 def compiler_options(train_cfg) -> dict | None:

@@ -20,7 +20,7 @@ from flax import nnx
 
 from gem3d_jax import checkpoint as ckpt_lib
 from gem3d_jax import config as config_lib
-from gem3d_jax import parallel, rundir, trainer
+from gem3d_jax import parallel, rundir, train_utils, trainer
 from gem3d_jax.policy import data as data_lib
 from gem3d_jax.policy import distill as distill_lib
 from gem3d_jax.policy import train_step as ts_lib
@@ -67,9 +67,11 @@ def load_teacher(teacher_dir: str, cfg):
 
 
 def build_policy(run, teacher_extractor=None, seed: int | None = None) -> PolicyModel:
-    rngs = nnx.Rngs(run.train.seed if seed is None else seed)
+    seed = run.train.seed if seed is None else seed
     ext = teacher_extractor if run.policy.distill == "pretrain_finetune" else None
-    return PolicyModel(run.policy, rngs=rngs, extractor=ext)
+    if ext is not None:  # the trained extractor goes in as it is (eagerly), not as constants of a compiled init
+        return PolicyModel(run.policy, rngs=nnx.Rngs(seed), extractor=ext)
+    return train_utils.build_module(lambda: PolicyModel(run.policy, rngs=nnx.Rngs(seed)))
 
 
 def train(run: PolicyRun, *, progress: bool = True, stop_after: int | None = None) -> dict:

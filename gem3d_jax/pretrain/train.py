@@ -31,11 +31,11 @@ from gem3d_jax.pretrain.model import GEM3D
 
 def build_model(run, seed: int | None = None):
     """The run's model (GEM3D or the baseline), freshly initialised."""
-    rngs = nnx.Rngs(run.train.seed if seed is None else seed)
+    seed = run.train.seed if seed is None else seed
     if run.method == "gem3d":
-        return GEM3D(run.model, rngs=rngs)
+        return train_utils.build_module(lambda: GEM3D(run.model, rngs=nnx.Rngs(seed)))
     if run.method == "manigaussian":
-        return ManiGaussianBaseline(run.baseline, rngs=rngs)
+        return train_utils.build_module(lambda: ManiGaussianBaseline(run.baseline, rngs=nnx.Rngs(seed)))
     raise ConfigError("method", run.method, "must be one of 'gem3d', 'manigaussian'")
 
 
