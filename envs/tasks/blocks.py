@@ -94,6 +94,19 @@ def fold_quarter(a: jax.Array) -> jax.Array:
     return jnp.pi / 4 - jnp.mod(jnp.pi / 4 - a, jnp.pi / 2)
 
 
+def _warn_xla_cpu_eigen() -> None:
+    """This scene's batched MJX physics deadlocks on XLA:CPU (compiles, then every thread idles) at 8-16 scenes;
+    1-2 scenes run. Single-threaded Eigen (XLA_FLAGS=--xla_cpu_multi_thread_eigen=false) let a 16-scene physics
+    benchmark finish but not a batch-12 expert run (measured 2026-12-22, benchmarks/BENCHMARKS.md, CPU "MJX
+    physics"). Say so up front instead of letting a run hang silently."""
+    import warnings
+
+    if jax.default_backend() == "cpu":
+        warnings.warn("the blocks scene's batched MJX physics hangs on XLA:CPU at >= 8 scenes: on a CPU use batches "
+                      "of <= 2 scenes or envs.cpu_reference (CPU MuJoCo); GPUs are not affected as far as known",
+                      RuntimeWarning, stacklevel=3)
+
+
 class BlocksScene(TaskEnv):
     """A platform and eight coloured cubes (see the module docstring)."""
 
@@ -143,6 +156,7 @@ class BlocksScene(TaskEnv):
 
     def __init__(self, config=None):
         super().__init__(config)
+        _warn_xla_cpu_eigen()
         self.block_geoms = np.array([self.geom_id(f"block{i}") for i in range(N_BLOCKS)])
         self.block_bodies = np.array([self.body_id(f"block{i}") for i in range(N_BLOCKS)])
         self.target_geoms = self.block_geoms[:N_TARGET]
