@@ -376,3 +376,11 @@ def test_gl_probe_skips_only_for_missing_egl(monkeypatch):
     monkeypatch.setattr(gl_reference, "GLRenderer", fails_with(ValueError("bad rig")))
     with pytest.raises(ValueError, match="bad rig"):
         gl_reference.gl_unavailable()
+
+
+def test_gl_unavailable_names_a_missing_renderer(monkeypatch):
+    """Where mujoco imported without its GL bindings (no mujoco.Renderer, as with wheels installed --no-deps), the GL
+    comparisons are skipped with the reason, not errored."""
+    monkeypatch.delattr(mujoco, "Renderer", raising=False)
+    why = gl_reference.gl_unavailable()
+    assert why is not None and "mujoco.Renderer is missing" in why and "PyOpenGL" in why
