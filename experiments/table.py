@@ -316,7 +316,7 @@ class Budget:
         planned for a policy and its evaluations that took 100-150 s).
 
         eval: rate per episode-keyframe of the warm evaluations (of the same episode count, when there are some),
-        plus the largest compile overhead seen when this one is cold (its env or checkpoint not yet loaded in this process); policy: seconds per training step;
+        plus the median compile overhead seen when this one is cold (its env or checkpoint not yet loaded in this process); policy: seconds per training step;
         teacher: the slowest teacher of that kind."""
         done = self._done(kind)
         if kind == "teacher":

@@ -12,6 +12,7 @@ import pytest
 from flax import nnx
 
 from gem3d_jax import geometry as geo
+from gem3d_jax import train_utils
 from gem3d_jax.nn import (
     MLP,
     SPD,
@@ -36,10 +37,7 @@ cjit = functools.partial(jax.jit, compiler_options=FAST)
 BOUNDS = np.array([[-0.32, -0.32, -0.04], [0.32, 0.32, 0.60]], np.float32)
 
 
-def build(ctor):
-    """Constructs an NNX module inside one jit (eager construction compiles every init op separately: slow on CPU)."""
-    g, _ = nnx.split(nnx.eval_shape(ctor))
-    return nnx.merge(g, cjit(lambda: nnx.state(ctor()))())
+build = train_utils.build_module  # one compiled init instead of one eager compile per parameter shape
 
 
 def _apply(module, fn, *args):

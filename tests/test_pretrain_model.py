@@ -20,6 +20,7 @@ from flax import nnx
 
 from envs import cameras
 from gem3d_jax import geometry as geo
+from gem3d_jax import train_utils
 from gem3d_jax.metrics import mean_psnr, ssim
 from gem3d_jax.pretrain import (
     GEM3D,
@@ -51,10 +52,7 @@ HS = WS = 16  # supervision views
 NV = 2
 
 
-def build(ctor):
-    """Constructs an NNX module inside one jit (eager construction compiles every init op separately: slow on CPU)."""
-    g, _ = nnx.split(nnx.eval_shape(ctor))
-    return nnx.merge(g, cjit(lambda: nnx.state(ctor()))())
+build = train_utils.build_module  # one compiled init instead of one eager compile per parameter shape
 
 
 def _stand_in_one(g, rig, height, width, background):

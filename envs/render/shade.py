@@ -16,9 +16,7 @@ import numpy as np
 
 from envs.render.scene import CompiledScene
 
-# Full f32 for every contraction: on GPU, XLA runs f32 dots in TF32 (10-bit mantissa) by default, which moved
-# depths by up to 0.9 mm at 1 m on an H100 (tests/test_render: exact up to the depth key otherwise).
-_HI = jax.lax.Precision.HIGHEST
+_HI = jax.lax.Precision.HIGHEST  # full f32 on GPU too (no TF32): see envs/render/intersect.py
 
 f32 = jnp.float32
 
