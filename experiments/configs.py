@@ -112,7 +112,9 @@ def pretrain_preset(name: str) -> PretrainRun:
         return PretrainRun(
             preset="tiny", workdir="runs/pretrain_tiny", model=model, baseline=BaselineConfig.from_gem3d(model),
             data=PretrainDataConfig(root="runs/data_tiny/surround8", tasks=("meat_off_grill",), heldout_episodes=2),
-            collect=CollectConfig(episodes=10, height=32, width=32, batch_size=10),
+            # batch 4 everywhere in tiny (this collection, the policy's, its evaluation, the tests): MJX physics
+            # compiles once per (scene, batch size), ~25 s on 2 CPU cores, and the grill tasks share one program
+            collect=CollectConfig(episodes=10, height=32, width=32, batch_size=4),
             # lr 1e-3 (paper: 1e-4): at 1e-4 the CPU preset's 100 steps leave the points diffuse (worse than the
             # training-mean cloud); at 1e-3 held-out Chamfer falls ~5x below it (measured, tests/test_pipeline.py).
             train=PretrainTrainConfig(steps=100, lr=1e-3, log_every=10, ckpt_every=50, eval_frames=8),
@@ -170,7 +172,7 @@ def policy_preset(name: str) -> PolicyRun:
         return PolicyRun(
             preset="tiny", workdir="runs/policy_tiny", policy=pol,
             data=PolicyDataConfig(root="runs/data_tiny/front", max_episodes=6),
-            collect=CollectConfig(episodes=6, height=32, width=32, batch_size=6),
+            collect=CollectConfig(episodes=6, height=32, width=32, batch_size=4),  # batch 4: see pretrain tiny
             train=PolicyTrainConfig(steps=300, batch_size=2, log_every=20),
             eval=EvalConfig(episodes=4, max_keyframes=10, shifts=("none",), batch_size=4),
         )

@@ -117,6 +117,7 @@ def _finite_state(s) -> jax.Array:
     return jnp.all(jnp.isfinite(q), -1) & jnp.all(jnp.isfinite(v), -1)
 
 
+@jax.jit  # one program over the state's ~90 leaves (eagerly: one dispatch, and on a cold cache one compile, each)
 def _select(done, old, new):
     return jax.tree.map(lambda a, b: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), old, new)
 
@@ -162,7 +163,11 @@ def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, sh
             frames.append(np.asarray(jnp.clip(rgb * 255, 0, 255).astype(jnp.uint8))[: min(show, B)])
             o = {"rgb": rgb, "depth": obs.depth[:, 0], "K": rigs.K[:, 0], "cam2world": rigs.cam2world[:, 0],
                  "proprio": proprio(s, jnp.float32(k)), "lang_ids": ids_np, "lang_mask": mask_np}
-            action = agent.act(o, keyframe_index=k)
+            # A trained agent's outputs are committed to its parameters' device, and jit keys its compiled programs
+            # on committedness: executing them directly compiled the MJX physics twice more (committed action,
+            # then committed state; ~15 s each on 2 CPU cores) beside the collections' uncommitted program. The
+            # keyframe (a few numbers per scene) goes in as fresh arrays, so every caller shares one program.
+            action = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), agent.act(o, keyframe_index=k))
             _check_step(ids, k, "action of the agent", action.pos[:n], action.quat[:n])
             acts.append(np.asarray(action.pos))
             s_new, _ = execute(s, action)

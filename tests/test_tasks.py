@@ -6,8 +6,8 @@ CPU budget: every physics test of a task reads one batched rollout of ``ROWS`` s
   row  7      the expert with the release replaced by a hold (the object stays grasped in the target region);
               for turn_tap (a joint condition) another random sequence
   rows 8..9   random keyframe sequences (uniform poses in SCENE_BOUNDS, random gripper)
-Physics runs in MJX for the grill scene (``MJX_SCENES``: its ``execute``, at ROWS = 10 scenes, is the tiny
-pretraining collection's program, compiled by conftest anyway; both tasks of the scene share it) and on CPU MuJoCo
+Physics runs in MJX for the grill scene (``MJX_SCENES``: its ``execute``, in chunks of 4 scenes, is the tiny
+preset's collection and evaluation program, compiled by conftest anyway; both tasks of the scene share it) and on CPU MuJoCo
 (``envs.cpu_reference``: the same controller, no compile) for the other scenes. Compiling ``execute`` for every
 scene cost ~1 minute each on CI's two cores; the experts' success in MJX over 100 episodes per task is measured by
 ``experiments.expert_success`` (results/expert_success.md). Resets, experts and success checks are the MJX-side
@@ -36,6 +36,7 @@ ROW_WRONG, ROW_HOLD = 6, 7
 ROWS = 10
 RANDOM_KFS = 4  # random keyframes per random row (the rest of the K slots repeat the last one)
 MJX_SCENES = ("grill",)  # scenes whose rollouts run in MJX; the others run on CPU MuJoCo (module docstring)
+MJX_BATCH = 4  # the tiny preset's MJX batch (its collections and evaluation): the compiled physics is shared
 
 
 # ---------------------------------------------------------------------------------------------- registry
@@ -152,10 +153,17 @@ def _rollout(name: str) -> dict:
     run = jax.tree.map(lambda *a: jnp.stack(a), *[pick(r) for r in rows])
     if tasks.scene_of(name) in MJX_SCENES:
         ex = rollout.compiled(scene_env, "execute")  # shared by both tasks of the scene
-        s = s0
-        for k in range(K):
-            s, dense = ex(s, jax.tree.map(lambda a: a[:, k], run))
-        traj = np.asarray(dense.qpos)
+        parts, trajs = [], []
+        for lo in range(0, ROWS, MJX_BATCH):  # chunks of MJX_BATCH rows, the last one padded with its last row
+            rows_c = np.minimum(np.arange(lo, lo + MJX_BATCH), ROWS - 1)
+            s = jax.tree.map(lambda a: a[rows_c], s0)
+            for k in range(K):
+                s, dense = ex(s, jax.tree.map(lambda a: a[rows_c, k], run))
+            n = min(MJX_BATCH, ROWS - lo)
+            parts.append(jax.tree.map(lambda a: a[:n], s))
+            trajs.append(np.asarray(dense.qpos)[:n])
+        s = jax.tree.map(lambda *a: jnp.concatenate(a), *parts)
+        traj = np.concatenate(trajs)
     else:  # CPU MuJoCo, one scene at a time; the final states stacked back into a batch
         one = lambda tree, r: jax.tree.map(lambda a: a[r], tree)  # noqa: E731
         finals = [cpu_reference.run_keyframes(env, one(s0, r), one(run, r), hold_s=0.0) for r in rows]

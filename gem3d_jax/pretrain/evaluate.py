@@ -71,7 +71,7 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
         imgs = jax.vmap(lambda gg: render(gg, rig, hs, hs, run.model.loss.background).rgb)(g)
         return p, m, imgs
 
-    preds, masks, renders, gts, masks_px = [], [], [], [], []
+    preds, masks, renders = [], [], []
     for s in range(0, len(idx), batch_size):
         ids = idx[s : s + batch_size]
         rgb = jnp.asarray(held.rgb[ids, FRONT_VIEW], jnp.float32) / 255.0
@@ -88,15 +88,25 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
         renders.append(np.asarray(im)[:n])
     preds, masks, renders = np.concatenate(preds), np.concatenate(masks), np.concatenate(renders)
 
-    # ground truth novel views, re-rendered from the stored state by the envs ray caster
-    for i in idx:
-        env = envs.load(held.tasks[i])
-        rgba = jnp.asarray(held.rgba[i]) if held.rgba.shape[1] else None
-        obs = env.render_qpos(jnp.asarray(held.qpos[i]), rig, hs, hs, rgba)
-        gts.append(np.asarray(obs.rgb))
-        masks_px.append(np.asarray(data_lib.inside_pixels(obs.depth, rig.K, rig.cam2world, bounds)))
-    gts = np.stack(gts)
-    masks_px = np.stack(masks_px)
+    # ground truth novel views, re-rendered from the stored state by the envs ray caster: one compiled, batched
+    # program per task over its frames (eagerly, the kinematics and ray casting of each frame dispatched ~1,000
+    # small ops and compiled most of them: 16 s of an empty-cache evaluation of 8 frames on 2 CPU cores)
+    from envs import rollout
+
+    gts = np.zeros((len(idx), novel_views, hs, hs, 3), np.float32)
+    depths = np.zeros((len(idx), novel_views, hs, hs), np.float32)
+    for task in dict.fromkeys(held.tasks[i] for i in idx):
+        rows = [a for a, i in enumerate(idx) if held.tasks[i] == task]
+        env = envs.load(task)
+        q = jnp.asarray(held.qpos[idx[rows]])
+        rgba = (jnp.asarray(held.rgba[idx[rows]]) if held.rgba.shape[1]
+                else jnp.broadcast_to(jnp.asarray(env.mj_model.geom_rgba, jnp.float32), (len(rows), env.mj_model.ngeom, 4)))
+        obs = rollout.compiled(env, "render_qpos", height=hs, width=hs)(q, rgba, rig)
+        gts[rows], depths[rows] = np.asarray(obs.rgb), np.asarray(obs.depth)
+    F = len(idx)
+    masks_px = np.asarray(jax.jit(data_lib.inside_pixels)(
+        jnp.asarray(depths), jnp.broadcast_to(jnp.asarray(rig.K), (F,) + rig.K.shape),
+        jnp.broadcast_to(jnp.asarray(rig.cam2world), (F,) + rig.cam2world.shape), jnp.asarray(bounds)))
 
     from envs import episodes as ep_lib
 
@@ -107,7 +117,10 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
         c = data_lib.fused_cloud(ep, int(held.slots[i]), bounds, with_geoms=has_seg)
         full.append(c[0] if has_seg else c)
         geoms.append(c[1] if has_seg else None)
-    cd_full = np.array([float(geo.chamfer_l2(jnp.asarray(preds[a]), jnp.asarray(full[a]), jnp.asarray(masks[a])))
+    # the fused clouds differ in size per frame: pad them to one shape (masked) so Chamfer compiles once
+    full_pad, full_mask = _pad_clouds(full)
+    cd = jax.jit(geo.chamfer_l2)
+    cd_full = np.array([float(cd(jnp.asarray(preds[a]), full_pad[a], jnp.asarray(masks[a]), full_mask[a]))
                         for a in range(len(idx))])
     gt_sub = held.gt[idx, :n_final]
     gt_sub_mask = held.gt_mask[idx, :n_final]
@@ -118,7 +131,8 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
     tr = tr[rng.choice(len(tr), min(len(tr), 16384), replace=False)]
     mi, mv = geo.farthest_point_sample(jnp.asarray(tr), jnp.ones(len(tr), bool), n_final)
     mean_cloud = jnp.asarray(tr)[mi]
-    cd_mean = np.array([float(geo.chamfer_l2(mean_cloud, jnp.asarray(full[a]))) for a in range(len(idx))])
+    ones = jnp.ones(mean_cloud.shape[0], bool)
+    cd_mean = np.array([float(cd(mean_cloud, full_pad[a], ones, full_mask[a])) for a in range(len(idx))])
     # how well the points follow the movable objects (the episodes' segmentation names each point's geom)
     cover, cover_mean = [], []
     for a, i in enumerate(idx):
@@ -159,6 +173,16 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
     if write_images:
         _write_strip(write_images, held, idx, renders, gts, preds, masks, full, np.asarray(bounds), res)
     return res
+
+
+def _pad_clouds(clouds: list) -> tuple[jax.Array, jax.Array]:
+    """[(P_i, 3)] -> (F, max P_i, 3) zero-padded and its (F, max P_i) validity mask."""
+    n = max(len(c) for c in clouds)
+    pts = np.zeros((len(clouds), n, 3), np.float32)
+    ok = np.zeros((len(clouds), n), bool)
+    for a, c in enumerate(clouds):
+        pts[a, : len(c)], ok[a, : len(c)] = c, True
+    return jnp.asarray(pts), jnp.asarray(ok)
 
 
 COVER_RADIUS = 0.03  # metres: an object point counts as covered with a predicted point this close
