@@ -24,7 +24,6 @@ from gem3d_jax.policy.aux_gnfactor import fine_samples, pixel_rays, stratified_s
 from gem3d_jax.policy.aux_manigaussian import GaussianRegressor
 from gem3d_jax.policy.model import PolicyModel
 from gem3d_jax.splat import Gaussians, render, render_dense
-from gem3d_jax.train_utils import build_module
 
 H = W = 16
 HS = WS = 16
@@ -177,7 +176,7 @@ def test_gaussian_regressor_render_matches_splat_reference():
 
 # ------------------------------------------------------------------------------------------------ training
 def _run(cfg, batch, steps):
-    model = build_module(lambda: PolicyModel(cfg, rngs=nnx.Rngs(0)))  # one compiled init, not one per shape
+    model = PolicyModel(cfg, rngs=nnx.Rngs(0))
     graphdef, state = ts_mod.init_train_state(model, cfg)
     p0 = jax.tree.map(jnp.copy, state.params)
     step = jax.jit(ts_mod.make_train_step(graphdef, cfg).pure, compiler_options=FAST)
