@@ -32,7 +32,7 @@ def check_workdir(run) -> None:
     """ConfigMismatchError if ``run.workdir`` holds a run of another kind or config (nothing is written)."""
     from gem3d_jax import checkpoint as ckpt_lib
 
-    ckpt_lib.check_config(run.workdir, run, ignore=("workdir", "train.devices"))
+    ckpt_lib.check_config(run.workdir, run, ignore=ckpt_lib.RESUME_IGNORE)
 
 
 def pretrain_data(run, progress: bool = True) -> None:

@@ -74,6 +74,11 @@ def read_config_dict(workdir: str) -> dict | None:
         return json.load(f)
 
 
+# Fields a resumed run may change: where it lives, how many devices it spreads over, and the CPU compile level
+# (XLA's optimisation level changes speed and float rounding, not what is computed).
+RESUME_IGNORE = ("workdir", "train.devices", "train.fast_compile")
+
+
 def check_config(workdir: str, cfg, ignore: Sequence[str] = ()) -> None:
     """Raise ConfigMismatchError if ``workdir`` holds a config that differs from ``cfg`` outside ``ignore``."""
     import warnings

@@ -26,6 +26,13 @@ def test_old_config_json_files_read_into_todays_schemas():
     assert pol.policy.head_norm == PolicyConfig().head_norm
     # resuming such a directory compares it with the defaults filled in: no spurious mismatch
     ckpt_lib.check_config(os.path.join(FIX, "policy"), pol, ignore=("workdir",))
+    # the CPU compile level may change on resume (the small preset turned it off); other train fields may not
+    import dataclasses
+
+    flipped = dataclasses.replace(pol, train=dataclasses.replace(pol.train, fast_compile=not pol.train.fast_compile))
+    ckpt_lib.check_config(os.path.join(FIX, "policy"), flipped, ignore=ckpt_lib.RESUME_IGNORE)
+    with pytest.raises(ckpt_lib.ConfigMismatchError, match="train.fast_compile"):
+        ckpt_lib.check_config(os.path.join(FIX, "policy"), flipped, ignore=("workdir",))
 
 
 def test_old_pretraining_export_restores_and_runs():

@@ -86,7 +86,7 @@ def train(run: PolicyRun, *, progress: bool = True, stop_after: int | None = Non
     workdir = run.workdir
     # before anything is written: the directory's kind and config, the teacher (a pretraining run matching the
     # policy) and the demonstrations
-    ckpt_lib.check_config(workdir, run, ignore=("workdir", "train.devices"))
+    ckpt_lib.check_config(workdir, run, ignore=ckpt_lib.RESUME_IGNORE)
     needs_teacher = rundir.teacher_of(run) is not None
     check_episodes(run.data.root, run.data.tasks)
     os.makedirs(workdir, exist_ok=True)

@@ -95,7 +95,7 @@ def train(run: PretrainRun, *, progress: bool = True, stop_after: int | None = N
     ``experiments/`` collects missing ones). ``stop_after``: return after this many steps of this call (tests use it
     to simulate an interruption). Returns the summary of :func:`gem3d_jax.trainer.run` (without the state)."""
     workdir = run.workdir
-    ckpt_lib.check_config(workdir, run, ignore=("workdir", "train.devices"))  # before anything is written
+    ckpt_lib.check_config(workdir, run, ignore=ckpt_lib.RESUME_IGNORE)  # before anything is written
     check_episodes(run.data.root, run.data.tasks)
     os.makedirs(workdir, exist_ok=True)
     ckpt_lib.write_json_atomic(os.path.join(workdir, "config.json"), config_lib.to_dict(run))
