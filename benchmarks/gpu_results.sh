@@ -47,7 +47,8 @@
 # committed as results/gpu_state/viewshift_small.tar (units, the small teacher's export, the policies' curves): to
 # extend that table on a later day (e.g. SEEDS=0,1,2), start from it: cp results/gpu_state/viewshift_small.tar gpu_state/state.tar
 # 2026-12-23: four more calls from it (SEEDS=0,1,2; 373, 541, 513, 97 s) did seed 1 and 2 of seed 2's six tasks;
-# the committed tar is now that state (3.4 MiB): one more call of the same command finishes seed 2.
+# then three more calls (later that day, 529, 457, 213 s) finished seed 2: the committed tar is the complete table's
+# state (4.2 MiB; SEEDS=0,1,2 reruns report TABLE COMPLETE at once).
 set -u
 PRESET=${PRESET:-default}
 PROTOCOL=${PROTOCOL:-single_task}
