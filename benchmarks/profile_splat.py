@@ -84,6 +84,12 @@ def parse_args(argv=None):
     p.add_argument("--no-tiled", action="store_true", help="skip the tiled-XLA raster stages")
     p.add_argument("--interpret", action="store_true", help="Pallas kernel in interpret mode (CPU)")
     p.add_argument("--num-warps", type=int, default=8)
+    p.add_argument("--chunk", type=int, default=None, help="list entries per kernel step (default 4 for the kernel)")
+    p.add_argument("--unroll", type=int, default=4, help="kernel chunks per 'every pixel stopped?' test (stages only; "
+                   "the one-program render keeps RasterConfig's default 4)")
+    p.add_argument("--bwd-groups", type=int, default=1,
+                   help="kernel-v2 experiment: partial gradient sums per tile in the backward (1, or num_warps: one "
+                   "per warp; RasterConfig.bwd_groups)")
     p.add_argument("--compile-workers", type=int, default=min(8, os.cpu_count() or 1))
     p.add_argument("--budget-s", type=float, default=180.0, help="start no new row past this time")
     p.add_argument("--trace", default=None, help="write a jax.profiler trace of one fwd+bwd per row under DIR")
@@ -206,7 +212,8 @@ class Row:
         return tiled.RasterConfig(tiles_x=self.tiles_x, tiles_y=self.tiles_y, tile_size=self.ts, capacity=self.cap,
                                   chunk=self.chunk if pallas else self.chunk_tiled,
                                   backend="pallas" if pallas else "xla",
-                                  interpret=self.args.interpret and pallas, num_warps=self.args.num_warps)
+                                  interpret=self.args.interpret and pallas, num_warps=self.args.num_warps,
+                                  unroll=self.args.unroll, bwd_groups=self.args.bwd_groups if pallas else 1)
 
     # -------------------------------------------------------------------- stage functions (pure, jittable)
 
@@ -359,7 +366,8 @@ class Row:
     def render_kw(self, backend):
         return dict(backend=backend, tile_capacity=self.cap, max_intersections=self.max_int,
                     chunk=self.chunk if backend == "pallas" else self.chunk_tiled, num_warps=self.args.num_warps,
-                    interpret=self.args.interpret and backend == "pallas")
+                    interpret=self.args.interpret and backend == "pallas",
+                    bwd_groups=self.args.bwd_groups if backend == "pallas" else 1)
 
     def f_render_fwd(self, g):
         from gem3d_jax import splat
@@ -498,7 +506,8 @@ def table(args, rows: list, meta: dict, full: bool) -> str:
     if full:
         lines += [f"Command: `python -m benchmarks.profile_splat {' '.join(sys.argv[1:])}`. Rows: N Gaussians x B "
                   f"scenes, {args.views} ring cameras per scene, {args.res}x{args.res}, tile 16, chunk "
-                  f"{meta['chunk']} (kernel) / {meta['chunk_tiled']} (tiled XLA). Milliseconds, median of up to "
+                  f"{meta['chunk']} (kernel; {args.num_warps} warps, unroll {args.unroll}, backward groups "
+                  f"{args.bwd_groups}) / {meta['chunk_tiled']} (tiled XLA). Milliseconds, median of up to "
                   f"{args.reps} calls (at most {args.max_s} s per stage), each stage jitted alone on the real "
                   "intermediate arrays of its row.", ""]
     lines += ["| stage | " + " | ".join(heads) + " |", "|---|" + "---:|" * len(rows)]
@@ -574,7 +583,7 @@ def main(argv=None) -> int:
         why = pallas_gpu.import_error() or (splat_api.probe_pallas() if jax.default_backend() == "gpu" else
                                              f"platform {jax.default_backend()!r}")
         notes.append(f"backend {args.backend!r} resolved to {backend!r} ({why})")
-    chunk = 4 if backend == "pallas" else (64 if jax.default_backend() == "gpu" else 32)
+    chunk = (args.chunk or 4) if backend == "pallas" else (64 if jax.default_backend() == "gpu" else 32)
     chunk_tiled = 64 if jax.default_backend() == "gpu" else 32
     with_tiled = not args.no_tiled and backend != "tiled"
     log(f"backend {backend!r} (requested {args.backend!r}), chunk {chunk}, "

@@ -323,8 +323,27 @@ class Budget:
             ws = [r["wall_s"] for r in done if r.get("teacher") == ctx.get("teacher")] or [r["wall_s"] for r in done]
             return statistics.median(ws) if ws else None
         if kind == "policy":
-            rs = [r["wall_s"] / max(r["train_steps"], 1) for r in done if not r.get("adopted") and r.get("train_steps")]
-            return statistics.median(rs) * ctx["steps"] if rs else None
+            # Per method (a GEM3D policy, with its teacher's forward pass in every step, took 2-3x a PerAct one on
+            # the H100). A policy whose task the process has not collected yet ("cold") also pays the physics
+            # compile of its demonstrations (~33 s for a scene on the H100, 2026-12-23): priced at the median
+            # overhead of cold units over the warm rate, or at the slowest unit seen while no unit says whether it
+            # was cold (pricing both at the median lost two GEM3D policies, ~100 s each, at the end of two calls).
+            done = [r for r in done if not r.get("adopted") and r.get("train_steps")]
+            if ctx.get("method") is not None:  # a method never timed is priced at --guess-s, not at another's rate
+                done = [r for r in done if (r.get("spec") or {}).get("method") == ctx["method"]]
+            if not done:
+                return None
+            per_step = lambda r: r["wall_s"] / max(r["train_steps"], 1)  # noqa: E731
+            warm = [r for r in done if r.get("cold") is False]
+            cold = [r for r in done if r.get("cold") is True]
+            rate = statistics.median(per_step(r) for r in (warm or done))
+            est = rate * ctx["steps"]
+            if ctx.get("cold"):
+                if cold and warm:
+                    est += statistics.median(max(r["wall_s"] - rate * r["train_steps"], 0.0) for r in cold)
+                else:
+                    est = max(est, max(per_step(r) for r in done) * ctx["steps"])
+            return est
         if kind == "eval":
             work = lambda r: max(r["episodes"] * r["max_keyframes"], 1)  # noqa: E731
             warm = [r for r in done if not r.get("cold")]
@@ -380,6 +399,7 @@ class Table:
         self.dev = device()
         self.commit = commit()
         self.budget = Budget(args.budget_s, t0, self.units, self.dev, args.guess_s)
+        self._collected: set = set()  # tasks whose demonstrations this process has collected (physics compiled)
         self.use_policy = dict(args.use_policy)
         self.teacher_dirs = dict(args.teacher)
         self.stopped = None  # why the run stopped early
@@ -502,7 +522,8 @@ class Table:
         if kind is not None and not self.ensure_teacher(kind):
             return None
         run = self.policy_run(key)
-        est_p = self.budget.estimate("policy", steps=run.train.steps)
+        cold_p = not set(key.tasks) <= self._collected  # its demonstrations' physics compiles in this process
+        est_p = self.budget.estimate("policy", steps=run.train.steps, method=key.method, cold=cold_p)
         n_cold = 2 * len(key.tasks)  # the first evaluation of each checkpoint and task compiles
         ests = [self.budget.estimate("eval", episodes=n, max_keyframes=self.max_keyframes, cold=i < n_cold)
                 for i, n in enumerate(group_evals)]
@@ -521,7 +542,9 @@ class Table:
         summ = pol_train.train(run, progress=_progress())
         wall = time.perf_counter() - t
         new = self._adopt(key, run.workdir, adopted=False)
-        new.update(wall_s=round(wall, 1), train_steps=int(summ["steps"]), transitions=summ.get("transitions"))
+        new.update(wall_s=round(wall, 1), train_steps=int(summ["steps"]), transitions=summ.get("transitions"),
+                   cold=cold_p)
+        self._collected |= set(key.tasks)
         if rec is not None:
             for u in list(self.units.all()):
                 if u.startswith(f"eval__{key.id}__"):

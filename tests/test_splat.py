@@ -354,6 +354,27 @@ def test_pallas_kernel_interpret_matches_tiled(batch):
 
 
 @needs_pallas
+def test_pallas_grouped_backward_interpret_matches_tiled(batch):
+    """The kernel-v2 experiment: the backward writing per-warp partial sums (bwd_groups = 8, each group one warp's
+    32 pixels) gives the gradients of the XLA path (the forward is the same kernel)."""
+    g, rig = batch["scenes"][0], batch["rigs"][0]
+    wr, _, wa = _weights((BV, BHW, BHW), 2)
+
+    def loss(g, groups):
+        o = splat.render(g, rig, BHW, BHW, BG, backend="pallas", tile_capacity=BCAP, interpret=True,
+                         bwd_groups=groups)
+        return jnp.sum(o.rgb * wr) + jnp.sum(o.depth) + jnp.sum(o.alpha * wa)
+
+    gk = jax.jit(jax.grad(loss), static_argnums=1)(g, 8)
+    (_, _), gx = batch["vg"](g, rig, "tiled", False)
+    for f in FIELDS:
+        assert _rel(getattr(gk, f), getattr(gx, f)) < 1e-5, f
+    assert float(jnp.max(jnp.abs(gk.means))) > 0.0
+    with pytest.raises(ValueError, match="bwd_groups"):
+        splat.render(g, rig, BHW, BHW, BG, backend="tiled", bwd_groups=3)
+
+
+@needs_pallas
 def test_pallas_kernels_lower_to_triton_for_cuda(batch):
     """Lowers forward + backward for the CUDA platform on this CPU machine (Triton IR generation; the PTX
     compile happens only on a GPU)."""
@@ -364,8 +385,12 @@ def test_pallas_kernels_lower_to_triton_for_cuda(batch):
     def loss(g):
         return jnp.sum(api.render_resolved(g, rig, BHW, BHW, BG, backend="pallas", **opts).rgb)
 
+    def loss_grouped(g):  # the kernel-v2 experiment's backward (per-warp partial sums)
+        return jnp.sum(api.render_resolved(g, rig, BHW, BHW, BG, backend="pallas", **opts, bwd_groups=8).rgb)
+
     try:
         lowered = jax.jit(jax.grad(loss)).trace(g).lower(lowering_platforms=("cuda",))
+        grouped = jax.jit(jax.grad(loss_grouped)).trace(g).lower(lowering_platforms=("cuda",))
         # jax.vmap over scenes: pallas_call's batching rule adds a grid axis.
         vmapped = jax.jit(jax.vmap(jax.grad(loss))).trace(batch["stacked"]).lower(lowering_platforms=("cuda",))
     except Exception as e:  # a jaxlib without the CUDA lowering rules
@@ -373,6 +398,7 @@ def test_pallas_kernels_lower_to_triton_for_cuda(batch):
             pytest.skip(f"cannot lower for CUDA here: {e}")
         raise
     assert lowered.as_text().count("xla.gpu.triton") == 2
+    assert grouped.as_text().count("xla.gpu.triton") == 2
     assert vmapped.as_text().count("xla.gpu.triton") == 2
 
 

@@ -181,6 +181,33 @@ def test_checkpoint_choice_reads_validation_only(first_run, tiny, tmp_path, monk
     assert all(f"report__{sh}__step{other}" in " ".join(summ["remaining"]) for sh in table.SHIFTS)
 
 
+def test_policy_cost_estimate_per_method_and_cold_collection(tmp_path):
+    """The planner prices a policy by its method's warm rate, plus the cold overhead when its task's demonstrations
+    are not collected yet in the process (the two GEM3D policies lost at the end of two GPU calls, 2026-12-23)."""
+    u = table.Units(str(tmp_path / "units"))
+    recs = [("gem3d", 50.0, False), ("gem3d", 54.0, False), ("gem3d", 100.0, True), ("peract", 18.0, False),
+            ("peract", 20.0, False)]
+    for i, (m, wall, cold) in enumerate(recs):
+        u.put(f"policy__{i}", dict(kind="policy", device="d", wall_s=wall, train_steps=1000, cold=cold,
+                                   spec=dict(method=m)))
+    b = table.Budget(None, 0.0, u, "d")
+    assert b.estimate("policy", steps=1000, method="peract", cold=False) == pytest.approx(19.0)
+    assert b.estimate("policy", steps=1000, method="gem3d", cold=False) == pytest.approx(52.0)
+    assert b.estimate("policy", steps=1000, method="gem3d", cold=True) == pytest.approx(52.0 + 48.0)
+    assert b.estimate("policy", steps=2000, method="gem3d", cold=False) == pytest.approx(104.0)
+    # a method never timed has no estimate (the planner assumes --guess-s); units written before the flag (no
+    # "cold"): a cold unit is priced at the slowest seen
+    assert b.estimate("policy", steps=1000, method="gnfactor", cold=False) is None
+    u2 = table.Units(str(tmp_path / "old"))
+    for i, wall in enumerate((30.0, 50.0, 90.0)):
+        u2.put(f"policy__{i}", dict(kind="policy", device="d", wall_s=wall, train_steps=1000, spec=dict(method="gem3d")))
+    b2 = table.Budget(None, 0.0, u2, "d")
+    assert b2.estimate("policy", steps=1000, method="gem3d", cold=False) == pytest.approx(50.0)
+    assert b2.estimate("policy", steps=1000, method="gem3d", cold=True) == pytest.approx(90.0)
+    assert table.Budget(None, 0.0, table.Units(str(tmp_path / "none")), "d").estimate(
+        "policy", steps=10, method="gem3d", cold=True) is None
+
+
 def test_relative_drop_by_hand():
     assert table.relative_drop(0.5, 0.3) == pytest.approx(0.4)
     assert table.relative_drop(0.0, 0.1) is None and table.relative_drop(None, 0.1) is None

@@ -125,6 +125,7 @@ def render(
     chunk: int | None = None,
     num_warps: int = 8,
     interpret: bool = False,
+    bwd_groups: int = 1,
 ) -> SplatOutput:
     """Renders 3D Gaussians into the cameras of a rig (3DGS / gsplat 'classic' maths, SH degree 0 or 1).
 
@@ -150,6 +151,8 @@ def render(
         64 on GPU, where each step of its while loop costs kernel launches).
     num_warps: Triton warps per tile program (8: one pixel per thread for 16x16 tiles).
     interpret: run the Pallas kernel in interpret mode.
+    bwd_groups: the Pallas backward's partial sums per tile (1; ``num_warps`` = one per warp): an experiment of
+        the kernel-v2 work (``RasterConfig.bwd_groups``), not yet measured to be faster.
 
     Returns ``SplatOutput``: rgb (V, H, W, 3), alpha (V, H, W), depth (V, H, W) = sum_i w_i z_i (camera z of
     the centres, alpha-composited, no background), overflow (V,) int32 dropped intersections,
@@ -159,6 +162,10 @@ def render(
     """
     _validate(gaussians, rig, height, width, background, backend, tile_size, tile_capacity, max_intersections,
               4 if chunk is None else chunk)
+    P = tile_size * tile_size
+    if not isinstance(bwd_groups, (int, np.integer)) or bwd_groups < 1 or bwd_groups & (bwd_groups - 1) \
+            or P % bwd_groups:
+        raise ValueError(f"bwd_groups must be a power of two dividing the tile's {P} pixels, got {bwd_groups!r}")
     resolved = resolve_backend(backend, interpret=interpret, chunk=4 if chunk is None else chunk,
                                num_warps=num_warps, tile_size=tile_size)
     if chunk is None:
@@ -167,7 +174,7 @@ def render(
         gaussians, rig, height, width, background, backend=resolved, tile_capacity=int(tile_capacity),
         max_intersections=None if max_intersections is None else int(max_intersections), near_plane=near_plane,
         far_plane=far_plane, eps2d=eps2d, radius_clip=radius_clip, tile_size=tile_size, chunk=int(chunk),
-        num_warps=num_warps, interpret=interpret,
+        num_warps=num_warps, interpret=interpret, bwd_groups=int(bwd_groups),
     )
 
 
@@ -210,9 +217,10 @@ def render_resolved(gaussians, rig, height, width, background, *, backend, **sta
 
 @partial(jax.jit, static_argnames=("height", "width", "backend", "tile_capacity", "max_intersections", "near_plane",
                                    "far_plane", "eps2d", "radius_clip", "tile_size", "chunk", "num_warps",
-                                   "interpret"))
+                                   "interpret", "bwd_groups"))
 def _render_batch(gaussians, K, cam2world, bg, *, height, width, backend, tile_capacity, max_intersections,
-                  near_plane, far_plane, eps2d, radius_clip, tile_size, chunk, num_warps, interpret) -> SplatOutput:
+                  near_plane, far_plane, eps2d, radius_clip, tile_size, chunk, num_warps, interpret,
+                  bwd_groups=1) -> SplatOutput:
     """B scenes: gaussians fields (B, N, ...), K (B, V, 3, 3), cam2world (B, V, 4, 4), bg (B, 3)."""
     popts = dict(near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, radius_clip=radius_clip)
     if backend == "dense":
@@ -234,7 +242,8 @@ def _render_batch(gaussians, K, cam2world, bg, *, height, width, backend, tile_c
     bins = binning.bin_gaussians(proj, height, width, tile_size=tile_size, tile_capacity=tile_capacity,
                                  max_intersections=cap_total)
     cfg = RasterConfig(tiles_x=tiles_x, tiles_y=tiles_y, tile_size=tile_size, capacity=tile_capacity, chunk=chunk,
-                       backend="pallas" if backend == "pallas" else "xla", interpret=interpret, num_warps=num_warps)
+                       backend="pallas" if backend == "pallas" else "xla", interpret=interpret, num_warps=num_warps,
+                       bwd_groups=bwd_groups)
     C, D, T = raster.raster(cfg, bins.feats, bins.start, bins.count, bins.tile_of)
     C = tiled.tiles_to_images(jnp.moveaxis(C, 0, -1), B * V, cfg, height, width)
     D = tiled.tiles_to_images(D, B * V, cfg, height, width)

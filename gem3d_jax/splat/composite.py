@@ -34,16 +34,40 @@ def pixel_centres(tile_x, tile_y, tile_size: int):
     return px, py
 
 
+def pixel_centres_grouped(tile_x, tile_y, tile_size: int, groups: int):
+    """``pixel_centres`` as (groups, P // groups) arrays (row g holds pixels g * P/groups ...), built without a
+    reshape (which the Pallas-Triton lowering may route through shared memory)."""
+    P = tile_size * tile_size
+    p = (jnp.arange(groups, dtype=jnp.int32)[:, None] * (P // groups)
+         + jnp.arange(P // groups, dtype=jnp.int32)[None, :])
+    col = p % tile_size
+    row = p // tile_size
+    px = (tile_x * tile_size + col).astype(jnp.float32) + 0.5
+    py = (tile_y * tile_size + row).astype(jnp.float32) + 0.5
+    return px, py
+
+
+def _b(v, pix):
+    """A per-entry (B,) array broadcast against per-pair arrays (B, *pix.shape)."""
+    return v[:, None] if pix.ndim == 1 else v[:, None, None]
+
+
+def _p(v):
+    """A per-pixel array (P,) or (groups, P / groups) broadcast against per-pair arrays."""
+    return v[None]
+
+
 def _alpha(f, kvalid, px, py):
-    """Per-pair quantities of a chunk. f: 10 arrays (B,); kvalid: (B,) bool; px, py: (P,)."""
+    """Per-pair quantities of a chunk. f: 10 arrays (B,); kvalid: (B,) bool; px, py: (P,) (or (groups, P / groups):
+    every per-pair array is then (B, groups, P / groups))."""
     mx, my, ca, cb, cc, op = f[0], f[1], f[2], f[3], f[4], f[5]
-    dx = mx[:, None] - px[None, :]
-    dy = my[:, None] - py[None, :]
-    power = 0.5 * (ca[:, None] * dx * dx + cc[:, None] * dy * dy) + cb[:, None] * dx * dy
+    dx = _b(mx, px) - _p(px)
+    dy = _b(my, px) - _p(py)
+    power = 0.5 * (_b(ca, px) * dx * dx + _b(cc, px) * dy * dy) + _b(cb, px) * dx * dy
     e = jnp.exp(-power)
-    raw = op[:, None] * e
+    raw = _b(op, px) * e
     alpha = jnp.minimum(MAX_ALPHA, raw)
-    ok = kvalid[:, None] & (power >= 0.0) & (alpha >= ALPHA_THRESHOLD)
+    ok = _b(kvalid, px) & (power >= 0.0) & (alpha >= ALPHA_THRESHOLD)
     alpha = jnp.where(ok, alpha, 0.0)
     return dx, dy, e, raw, alpha, ok
 
@@ -51,8 +75,8 @@ def _alpha(f, kvalid, px, py):
 def _transmittance(alpha, logT, done):
     """log T bookkeeping of a chunk. Returns (alive (B,P) bool, T_excl (B,P), new logT, new done)."""
     l = jnp.log1p(-alpha)
-    logT_incl = logT[None, :] + jnp.cumsum(l, axis=0)
-    alive = (logT_incl > LOG_T_THRESHOLD) & (done[None, :] < 0.5)
+    logT_incl = logT[None] + jnp.cumsum(l, axis=0)
+    alive = (logT_incl > LOG_T_THRESHOLD) & (done[None] < 0.5)
     T_excl = jnp.exp(logT_incl - l)
     new_logT = logT + jnp.sum(jnp.where(alive, l, 0.0), axis=0)
     n_alive = jnp.sum(alive.astype(jnp.int32), axis=0)
@@ -78,6 +102,10 @@ def bwd_chunk(f, kvalid, px, py, state, cot):
 
     state = (logT, done, cumg), each (P,); cot = (vr, vg, vb, vd, G, TvT), each (P,): cotangents of C and D,
     G = C . vC + D . vD and T_final * vT. Returns (10 gradient rows (B,), new state).
+
+    Grouped form (the kernel's ``bwd_groups`` > 1): px, py, the state and cot are (groups, P / groups); each
+    gradient row is then (B, groups), the partial sums over each group of pixels (summed over groups by the caller),
+    so that the reductions stay inside a warp when a group is one warp's pixels.
     """
     logT, done, cumg = state
     vr, vg, vb, vd, G, TvT = cot
@@ -85,25 +113,27 @@ def bwd_chunk(f, kvalid, px, py, state, cot):
     dx, dy, e, raw, alpha, ok = _alpha(f, kvalid, px, py)
     alive, T_excl, logT, done = _transmittance(alpha, logT, done)
     w = jnp.where(alive & ok, alpha * T_excl, 0.0)
-    cdot = r[:, None] * vr[None, :] + g[:, None] * vg[None, :] + b[:, None] * vb[None, :] + z[:, None] * vd[None, :]
+    cdot = _b(r, px) * _p(vr) + _b(g, px) * _p(vg) + _b(b, px) * _p(vb) + _b(z, px) * _p(vd)
     gp = w * cdot
-    rest = G[None, :] + TvT[None, :] - cumg[None, :] - jnp.cumsum(gp, axis=0)  # colour behind i (+ the T term)
+    rest = _p(G) + _p(TvT) - _p(cumg) - jnp.cumsum(gp, axis=0)  # colour behind i (+ the T term)
     dalpha = T_excl * cdot - rest / (1.0 - alpha)
     # Only pairs that were composited, on the unclamped branch of alpha = min(0.99, o exp(-power)).
     dalpha = jnp.where((w > 0.0) & (raw <= MAX_ALPHA), dalpha, 0.0)
-    d_op = jnp.sum(e * dalpha, axis=1)
-    dpow = -op[:, None] * e * dalpha  # d alpha / d power = -o exp(-power)
-    sx = jnp.sum(dpow * dx, axis=1)
-    sy = jnp.sum(dpow * dy, axis=1)
-    d_ca = 0.5 * jnp.sum(dpow * dx * dx, axis=1)
-    d_cb = jnp.sum(dpow * dx * dy, axis=1)
-    d_cc = 0.5 * jnp.sum(dpow * dy * dy, axis=1)
-    d_mx = ca * sx + cb * sy  # d power / d mean = conic (mean - pixel)
-    d_my = cb * sx + cc * sy
-    d_r = jnp.sum(w * vr[None, :], axis=1)
-    d_g = jnp.sum(w * vg[None, :], axis=1)
-    d_b = jnp.sum(w * vb[None, :], axis=1)
-    d_z = jnp.sum(w * vd[None, :], axis=1)
+    red = lambda x: jnp.sum(x, axis=-1)  # noqa: E731 - over the tile's pixels (or over each group's)
+    col = (lambda v: v) if px.ndim == 1 else (lambda v: v[:, None])  # (B,) against the reduced (B,) / (B, groups)
+    d_op = red(e * dalpha)
+    dpow = -_b(op, px) * e * dalpha  # d alpha / d power = -o exp(-power)
+    sx = red(dpow * dx)
+    sy = red(dpow * dy)
+    d_ca = 0.5 * red(dpow * dx * dx)
+    d_cb = red(dpow * dx * dy)
+    d_cc = 0.5 * red(dpow * dy * dy)
+    d_mx = col(ca) * sx + col(cb) * sy  # d power / d mean = conic (mean - pixel)
+    d_my = col(cb) * sx + col(cc) * sy
+    d_r = red(w * _p(vr))
+    d_g = red(w * _p(vg))
+    d_b = red(w * _p(vb))
+    d_z = red(w * _p(vd))
     cumg = cumg + jnp.sum(gp, axis=0)
     grads = (d_mx, d_my, d_ca, d_cb, d_cc, d_op, d_r, d_g, d_b, d_z)
     return grads, (logT, done, cumg)

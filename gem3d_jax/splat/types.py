@@ -98,6 +98,11 @@ class RasterConfig:
     interpret: bool = False  # run the Pallas kernel in interpret mode (CPU tests)
     num_warps: int = 8
     unroll: int = 4  # Pallas kernel: chunks per "every pixel stopped?" test
+    # Pallas backward: pixel groups per tile whose partial gradient sums are written per intersection (1: one sum
+    # over the tile's pixels, a cross-warp reduction per gradient field and chunk; num_warps: one group per warp,
+    # reductions inside a warp, and a group-sum in XLA afterwards). An experiment of the kernel-v2 work
+    # (benchmarks/profile_splat.py --bwd-groups); the XLA path ignores it.
+    bwd_groups: int = 1
 
     @property
     def tiles_per_view(self) -> int:
