@@ -98,46 +98,20 @@ def _fwd_kernel(start_ref, count_ref, feat_ref, c_ref, d_ref, t_ref, *, cfg):
 
 
 def _bwd_kernel(start_ref, count_ref, feat_ref, ct_ref, zeros_ref, out_ref, *, cfg):
+    """Per-intersection gradient rows into out (F, L + PAD). With ``cfg.bwd_groups`` W > 1 (the kernel-v2
+    experiment) the tile's pixels are (W, P / W) arrays: each gradient field is summed over each group only (inside
+    a warp when a group is one warp's 32 pixels) and written as (B, W) partial rows into out (F, L + PAD, W), which
+    ``raster_bwd`` sums over the groups."""
     del zeros_ref  # aliased to out_ref: the output starts as zeros
-    B, P, U = cfg.chunk, cfg.tile_size**2, cfg.unroll
-    g, s, n, px, py = _tile_setup(cfg, start_ref, count_ref)
-    lane = jnp.arange(B, dtype=jnp.int32)
-    cot = tuple(ct_ref[k, g, :] for k in range(6))
-
-    def cond(c):
-        return (c[0] * (B * U) < n) & (jnp.min(c[2]) < 0.5)
-
-    def body(c):
-        i, st = c[0], c[1:]
-
-        def step(j, st):
-            k0 = (i * U + j) * B
-            kvalid = k0 + lane < n
-            grads, st = composite.bwd_chunk(_load_rows(feat_ref, s + k0, B), kvalid, px, py, st, cot)
-            for k in range(NUM_FEATURES):
-                plt.store(out_ref.at[jnp.int32(k), pl.ds(s + k0, B)], grads[k], mask=kvalid)
-            return st
-
-        st = lax.fori_loop(0, U, step, tuple(st))
-        return (i + 1, *st)
-
-    z = jnp.zeros((P,), jnp.float32)
-    lax.while_loop(cond, body, (jnp.int32(0), z, z, z))
-
-
-def _bwd_kernel_grouped(start_ref, count_ref, feat_ref, ct_ref, zeros_ref, out_ref, *, cfg):
-    """``_bwd_kernel`` with the tile's pixels as (groups, P / groups) arrays: each gradient field is summed over
-    each group only (inside a warp when a group is one warp's 32 pixels) and written as (B, groups) partial rows
-    into out (F, L + PAD, groups); ``raster_bwd`` sums the groups."""
-    del zeros_ref
     B, P, U, W = cfg.chunk, cfg.tile_size**2, cfg.unroll, cfg.bwd_groups
-    g = pl.program_id(0)
-    s = start_ref[g]
-    n = count_ref[g]
-    t = lax.rem(g, cfg.tiles_per_view)
-    px, py = composite.pixel_centres_grouped(lax.rem(t, cfg.tiles_x), lax.div(t, cfg.tiles_x), cfg.tile_size, W)
+    g, s, n, px, py = _tile_setup(cfg, start_ref, count_ref)
+    if W > 1:
+        t = lax.rem(g, cfg.tiles_per_view)
+        px, py = composite.pixel_centres_grouped(lax.rem(t, cfg.tiles_x), lax.div(t, cfg.tiles_x), cfg.tile_size, W)
+        cot = tuple(ct_ref[k, g, :, :] for k in range(6))
+    else:
+        cot = tuple(ct_ref[k, g, :] for k in range(6))
     lane = jnp.arange(B, dtype=jnp.int32)
-    cot = tuple(ct_ref[k, g, :, :] for k in range(6))
 
     def cond(c):
         return (c[0] * (B * U) < n) & (jnp.min(c[2]) < 0.5)
@@ -149,15 +123,18 @@ def _bwd_kernel_grouped(start_ref, count_ref, feat_ref, ct_ref, zeros_ref, out_r
             k0 = (i * U + j) * B
             kvalid = k0 + lane < n
             grads, st = composite.bwd_chunk(_load_rows(feat_ref, s + k0, B), kvalid, px, py, st, cot)
-            mask = jnp.broadcast_to(kvalid[:, None], (B, W))
             for k in range(NUM_FEATURES):
-                plt.store(out_ref.at[jnp.int32(k), pl.ds(s + k0, B), :], grads[k], mask=mask)
+                if W > 1:
+                    plt.store(out_ref.at[jnp.int32(k), pl.ds(s + k0, B), :], grads[k],
+                              mask=jnp.broadcast_to(kvalid[:, None], (B, W)))
+                else:
+                    plt.store(out_ref.at[jnp.int32(k), pl.ds(s + k0, B)], grads[k], mask=kvalid)
             return st
 
         st = lax.fori_loop(0, U, step, tuple(st))
         return (i + 1, *st)
 
-    z = jnp.zeros((W, P // W), jnp.float32)
+    z = jnp.zeros(px.shape, jnp.float32)
     lax.while_loop(cond, body, (jnp.int32(0), z, z, z))
 
 
@@ -189,24 +166,14 @@ def raster_bwd(cfg, feats, start, count, cot):
         if P % W or W & (W - 1):
             raise ValueError(f"bwd_groups must be a power of two dividing the tile's {P} pixels, got {W!r}")
         ct = ct.reshape(6, G, W, P // W)
-        zeros = jnp.zeros(feats.shape + (W,), jnp.float32)
-        part = pl.pallas_call(
-            functools.partial(_bwd_kernel_grouped, cfg=cfg),
-            out_shape=jax.ShapeDtypeStruct(zeros.shape, jnp.float32),
-            grid=(G,),
-            input_output_aliases={4: 0},
-            interpret=cfg.interpret,
-            compiler_params=_compiler_params(cfg),
-            name="splat_raster_bwd_grouped",
-        )(start, count, feats, ct, zeros)
-        return jnp.sum(part, axis=-1)
-    zeros = jnp.zeros(feats.shape, jnp.float32)
-    return pl.pallas_call(
+    zeros = jnp.zeros(feats.shape + ((W,) if W > 1 else ()), jnp.float32)
+    out = pl.pallas_call(
         functools.partial(_bwd_kernel, cfg=cfg),
-        out_shape=jax.ShapeDtypeStruct(feats.shape, jnp.float32),
+        out_shape=jax.ShapeDtypeStruct(zeros.shape, jnp.float32),
         grid=(G,),
         input_output_aliases={4: 0},
         interpret=cfg.interpret,
         compiler_params=_compiler_params(cfg),
-        name="splat_raster_bwd",
+        name="splat_raster_bwd" if W == 1 else "splat_raster_bwd_grouped",
     )(start, count, feats, ct, zeros)
+    return jnp.sum(out, axis=-1) if W > 1 else out
