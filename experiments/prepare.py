@@ -50,13 +50,31 @@ def policy_data(run, progress: bool = True) -> None:
     _collect_missing(run.data.tasks, run.data.root, run.collect, views, progress)
 
 
+def _uses_teacher(cfg) -> bool:
+    return cfg.uses_teacher or cfg.distill == "pretrain_finetune"
+
+
+def _resolved(run):
+    """The policy run as its training will write it, derived without writing anything: the teacher that
+    :func:`teacher` would set (the preset's pretraining run when none is given) and the vocabulary size of its
+    tokenizer. A rerun of a finished or killed run is compared with its config.json in this form (comparing the
+    raw command line flagged the derived teacher and vocab_size as changes, so no policy run could be resumed
+    through here)."""
+    from gem3d_jax.policy import train as train_lib
+
+    if _uses_teacher(run.policy) and not run.teacher:
+        from experiments import configs
+
+        run = dataclasses.replace(run, teacher=configs.pretrain_preset(run.preset).workdir)
+    return train_lib.prepare_config(run)[0]
+
+
 def teacher(run, progress: bool = True):
     """The policy run with ``teacher`` set: the given one (checked), or the preset's own pretraining run, pretrained
     first if it has not finished (no ``export/params.npz``). Runs whose method needs no teacher come back unchanged."""
     from gem3d_jax import rundir
 
-    cfg = run.policy
-    if not (cfg.uses_teacher or cfg.distill == "pretrain_finetune"):
+    if not _uses_teacher(run.policy):
         return run
     if run.teacher:
         rundir.teacher_of(run)  # a pretraining run with trained parameters, matching the policy (D, bounds, width)
@@ -76,7 +94,7 @@ def teacher(run, progress: bool = True):
 
 def policy_run(run, progress: bool = True):
     """Everything a policy run needs: its teacher (see :func:`teacher`) and its demonstrations. Returns the run."""
-    check_workdir(run)
+    check_workdir(_resolved(run))
     run = teacher(run, progress)
     policy_data(run, progress)
     return run

@@ -131,6 +131,21 @@ def test_config_mismatch_is_refused(tiny, tmp_path):
         ptrain.train(run, progress=False)
 
 
+def test_policy_cli_rerun_passes_the_workdir_check(tiny):
+    """The policy CLI run again with the same arguments is the same run (its derived fields, the tokenizer's
+    vocab_size and the teacher, are compared as training writes them), so a finished run reruns and a killed one
+    resumes; a changed setting is still refused, by name."""
+    from experiments import policy, prepare
+
+    argv = ["--task", POLICY_TASK, "--workdir", tiny["policy"], "--teacher", tiny["teacher"],
+            "--data.root", tiny["policy_data"]]
+    _, run = policy.parse(argv)
+    prepare.check_workdir(prepare._resolved(run))
+    _, changed = policy.parse(argv + ["--policy.lr", "0.5"])
+    with pytest.raises(ckpt_lib.ConfigMismatchError, match=r"policy\.lr"):
+        prepare.check_workdir(prepare._resolved(changed))
+
+
 def test_fit_cli_names_bad_steps(tiny, tmp_path, capsys):
     from experiments import fit as fit_cli
 
