@@ -32,7 +32,7 @@
 # method reuse the compiled programs through JAX's persistent cache ($JAX_COMPILATION_CACHE_DIR, not carried).
 #
 # Knobs: PRESET (default), PROTOCOL (single_task), TASKS (the paper's six), METHODS (gem3d,peract; 'all'), SEEDS (0),
-# EPISODES / VAL_EPISODES / MAX_KEYFRAMES / STEPS (the table's defaults), NAME, BUDGET (seconds for the whole command, 560),
+# EPISODES / VAL_EPISODES / MAX_KEYFRAMES / STEPS (the table's defaults), POLICY_SET ("policy.lr=1e-2 ...": --set), NAME, BUDGET (seconds for the whole command, 560),
 # PRETRAIN_ARGS (overrides for both pretraining runs), TEACHER_S (at most this many seconds of pretraining in this call:
 # the rest of the call goes to the table's units that need no teacher; the teacher resumes next call), TEACHER_BG
 # (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared), GUESS_S (cost assumed for a unit never timed, 240), COMMIT.
@@ -59,6 +59,7 @@ EPISODES=${EPISODES:-}
 VAL_EPISODES=${VAL_EPISODES:-}
 MAX_KEYFRAMES=${MAX_KEYFRAMES:-}
 STEPS=${STEPS:-}
+POLICY_SET=${POLICY_SET:-}  # space-separated FIELD=VALUE overrides of every policy run (experiments.table --set)
 BUDGET=${BUDGET:-560}
 GUESS_S=${GUESS_S:-240}
 PRETRAIN_ARGS=${PRETRAIN_ARGS:-}
@@ -153,6 +154,7 @@ args=(--protocol "$PROTOCOL" --preset "$PRESET" --name "$NAME" --methods "$METHO
 [ -n "$VAL_EPISODES" ] && args+=(--val-episodes "$VAL_EPISODES")
 [ -n "$MAX_KEYFRAMES" ] && args+=(--max-keyframes "$MAX_KEYFRAMES")
 [ -n "$STEPS" ] && args+=(--steps "$STEPS")
+for kv in $POLICY_SET; do args+=(--set "$kv"); done
 if [ -n "$METHODS" ] && [ "$(left)" -gt 60 ]; then
   timeout "$(tmo 25)" python3 -m experiments.table "${args[@]}" --budget-s $(( $(left) - 40 )) \
       > "$LOG/table.txt" 2>&1

@@ -383,6 +383,7 @@ class Table:
             self.base = configs.policy_preset(self.preset)
         except ValueError as e:  # an unknown preset: the message names the presets
             raise UnknownNameError("--preset", self.preset, f"must be one of {', '.join(configs.PRESETS)}") from None
+        self._overridden(self.base)  # a bad --set field or value stops here, before any work
         self.tasks = tuple(args.tasks)
         self.methods = tuple(args.methods)
         self.seeds = tuple(args.seeds)
@@ -437,7 +438,17 @@ class Table:
         )
         if kind is not None:
             run = dataclasses.replace(run, teacher=self.teacher_dir(kind))
-        return run
+        return self._overridden(run)
+
+    def _overridden(self, run):
+        """The run with the --set overrides (FIELD=VALUE) applied; a bad field or value raises ConfigError."""
+        from gem3d_jax import config as config_lib
+
+        argv = []
+        for item in self.args.policy_set:
+            k, v = item.split("=", 1)
+            argv += [f"--{k.strip()}", v]
+        return config_lib.apply_overrides(run, argv) if argv else run
 
     def teacher_run(self, kind: str):
         from experiments import configs
@@ -803,6 +814,7 @@ class Table:
             "episodes": self.episodes, "val_episodes": self.val_episodes, "max_keyframes": self.max_keyframes,
             "val_seed": self.val_seed, "report_seed": self.report_seed, "steps": self.steps,
             "seeds": list(self.seeds), "tasks": list(self.tasks), "methods": list(self.methods),
+            "policy_set": list(self.args.policy_set),
             "demo_seeds": {t: sorted(s) for t, s in demos.items()},
             "notes": sorted({f"{k}: {n}" for k in self._all_keys() if (p := self.policy_record(k))
                              for n in p.get("notes", [])}),
@@ -972,6 +984,8 @@ def deviations(summ) -> list:
     if len(summ["seeds"]) < PAPER_SEEDS:
         out.append(f"{len(summ['seeds'])} training seed(s) (paper: {PAPER_SEEDS})")
     out.append(f"preset {m['preset']} (policy and teacher sizes, image size, demonstrations: experiments/configs.py)")
+    if m.get("policy_set"):
+        out.append("policy settings overridden: " + ", ".join(m["policy_set"]))
     return out + list(m["notes"])
 
 
@@ -1209,6 +1223,9 @@ def parse(argv):
     a("--teacher", type=_teacher, action="append", default=[], metavar="KIND=DIR",
       help="pretraining run of a teacher kind (gem3d, manigaussian) instead of the preset's (repeatable)")
     a("--report-only", action="store_true", help="train and evaluate nothing: rewrite the outputs from the units")
+    a("--set", dest="policy_set", action="append", default=[], metavar="FIELD=VALUE",
+      help="override a field of every policy run (e.g. policy.lr=1e-2; repeatable), after the preset and the "
+      "method; listed with the table's deviations. Give such a table its own --name")
     args = p.parse_args(argv)
     args.methods = list(METHODS) if args.methods == "all" else _comma(args.methods)
     bad = [m for m in args.methods if m not in METHODS]
@@ -1221,6 +1238,9 @@ def parse(argv):
     args.shifts = [s for s in SHIFTS if s in args.shifts]
     default_tasks = PAPER_TASKS if args.protocol == "single_task" else ABLATION_TASKS
     args.tasks = _comma(args.tasks) if args.tasks else list(default_tasks)
+    for item in args.policy_set:
+        if "=" not in item or not item.split("=", 1)[0].strip():
+            p.error(f"--set takes FIELD=VALUE (e.g. policy.lr=1e-2), got {item!r}")
     for flag in ("episodes", "val_episodes", "max_keyframes", "steps", "batch_size"):
         v = getattr(args, flag)
         if v is not None and v <= 0:

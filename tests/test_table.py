@@ -208,6 +208,29 @@ def test_policy_cost_estimate_per_method_and_cold_collection(tmp_path):
         "policy", steps=10, method="gem3d", cold=True) is None
 
 
+def test_set_overrides_every_policy_run_and_bad_fields_stop_early(tmp_path):
+    """--set FIELD=VALUE reaches every policy run the table trains (after the method's own settings) and is listed
+    with the deviations; a field that does not exist stops the table before any work, by name."""
+    from gem3d_jax.errors import ConfigError
+
+    def make(*extra):
+        args = table.parse(["--preset", "tiny", "--tasks", POLICY_TASK, "--methods", "peract,gem3d", *extra])
+        args.preset_auto, args.name, args.root = None, "t", str(tmp_path / "t")
+        return table.Table(args, "cmd", 0.0)
+
+    t = make("--set", "policy.lr=0.02", "--set", "policy.trans_label_sigma=0.5")
+    for key in t.keys:
+        run = t.policy_run(key)
+        assert run.policy.lr == 0.02 and run.policy.trans_label_sigma == 0.5, key
+        assert run.policy.distill == table.METHODS[key.method][0]
+    assert t.meta([])["policy_set"] == ["policy.lr=0.02", "policy.trans_label_sigma=0.5"]
+    assert make().policy_run(t.keys[0]).policy.lr != 0.02
+    with pytest.raises(ConfigError, match="policy.no_such_field"):
+        make("--set", "policy.no_such_field=1")
+    with pytest.raises(SystemExit):
+        table.parse(["--set", "policy.lr"])
+
+
 def test_relative_drop_by_hand():
     assert table.relative_drop(0.5, 0.3) == pytest.approx(0.4)
     assert table.relative_drop(0.0, 0.1) is None and table.relative_drop(None, 0.1) is None
