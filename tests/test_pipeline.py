@@ -87,7 +87,8 @@ def test_policy_learned_beyond_its_label_prior(fit):
 @pytest.mark.xfail(strict=False, reason=(
     "not met by the tiny CPU preset within CI's budget: after its 300 steps (batch 2) 26% of the 73 training "
     "keyframes are within 1 voxel and +-1 rotation bin (measured 2026-12-17 with the options of "
-    "results/policy_learning.md; 12-15% before them); 600 steps give 49%"))
+    "results/policy_learning.md; 12-15% before them); 600 steps give 48/32/30% on seeds 0-2, and lr 1e-2 with "
+    "half the label width 82/63/48% (2026-12-23), not adopted: at 300 steps it fits 12-45%"))
 def test_policy_learned_its_training_keyframes(fit):
     """Translation argmax within 1 voxel and all rotation bins within +-1 on >= 80% of training keyframes."""
     r = fit
