@@ -24,27 +24,24 @@ import jax.numpy as jnp
 from gem3d_jax.splat.types import ALPHA_THRESHOLD, LOG_T_THRESHOLD, MAX_ALPHA
 
 
+def _centres(p, tile_x, tile_y, tile_size: int):
+    """x and y pixel-centre coordinates of the in-tile pixel indices ``p`` (row-major inside the tile)."""
+    px = (tile_x * tile_size + p % tile_size).astype(jnp.float32) + 0.5
+    py = (tile_y * tile_size + p // tile_size).astype(jnp.float32) + 0.5
+    return px, py
+
+
 def pixel_centres(tile_x, tile_y, tile_size: int):
     """(P,) x and y pixel-centre coordinates of a tile (P = tile_size^2, row-major inside the tile)."""
-    p = jnp.arange(tile_size * tile_size, dtype=jnp.int32)
-    col = p % tile_size
-    row = p // tile_size
-    px = (tile_x * tile_size + col).astype(jnp.float32) + 0.5
-    py = (tile_y * tile_size + row).astype(jnp.float32) + 0.5
-    return px, py
+    return _centres(jnp.arange(tile_size * tile_size, dtype=jnp.int32), tile_x, tile_y, tile_size)
 
 
 def pixel_centres_grouped(tile_x, tile_y, tile_size: int, groups: int):
     """``pixel_centres`` as (groups, P // groups) arrays (row g holds pixels g * P/groups ...), built without a
     reshape (which the Pallas-Triton lowering may route through shared memory)."""
-    P = tile_size * tile_size
-    p = (jnp.arange(groups, dtype=jnp.int32)[:, None] * (P // groups)
-         + jnp.arange(P // groups, dtype=jnp.int32)[None, :])
-    col = p % tile_size
-    row = p // tile_size
-    px = (tile_x * tile_size + col).astype(jnp.float32) + 0.5
-    py = (tile_y * tile_size + row).astype(jnp.float32) + 0.5
-    return px, py
+    n = tile_size * tile_size // groups
+    p = jnp.arange(groups, dtype=jnp.int32)[:, None] * n + jnp.arange(n, dtype=jnp.int32)[None, :]
+    return _centres(p, tile_x, tile_y, tile_size)
 
 
 def _b(v, pix):
