@@ -17,7 +17,7 @@ from gem3d_jax.geometry.camera import Rig, validate_resolution
 from gem3d_jax.splat import binning, pallas_gpu, raster, tiled
 from gem3d_jax.splat.dense import render_dense
 from gem3d_jax.splat.projection import Projected, project
-from gem3d_jax.splat.types import Gaussians, RasterConfig, SplatOutput
+from gem3d_jax.splat.types import Gaussians, RasterConfig, SplatOutput, check_bwd_groups
 
 BACKENDS = ("auto", "tiled", "pallas", "dense")
 TILE_SIZES = (4, 8, 16, 32)
@@ -162,10 +162,7 @@ def render(
     """
     _validate(gaussians, rig, height, width, background, backend, tile_size, tile_capacity, max_intersections,
               4 if chunk is None else chunk)
-    P = tile_size * tile_size
-    if not isinstance(bwd_groups, (int, np.integer)) or bwd_groups < 1 or bwd_groups & (bwd_groups - 1) \
-            or P % bwd_groups:
-        raise ValueError(f"bwd_groups must be a power of two dividing the tile's {P} pixels, got {bwd_groups!r}")
+    check_bwd_groups(int(bwd_groups) if isinstance(bwd_groups, np.integer) else bwd_groups, tile_size)
     resolved = resolve_backend(backend, interpret=interpret, chunk=4 if chunk is None else chunk,
                                num_warps=num_warps, tile_size=tile_size)
     if chunk is None:

@@ -161,11 +161,8 @@ def raster_bwd(cfg, feats, start, count, cot):
     G = start.shape[0]
     ct = jnp.stack(cot)  # (6, G, P)
     W = cfg.bwd_groups
-    if W > 1:
-        P = cfg.tile_size**2
-        if P % W or W & (W - 1):
-            raise ValueError(f"bwd_groups must be a power of two dividing the tile's {P} pixels, got {W!r}")
-        ct = ct.reshape(6, G, W, P // W)
+    if W > 1:  # RasterConfig checked W (a power of two dividing the tile's pixels)
+        ct = ct.reshape(6, G, W, cfg.tile_size**2 // W)
     zeros = jnp.zeros(feats.shape + ((W,) if W > 1 else ()), jnp.float32)
     out = pl.pallas_call(
         functools.partial(_bwd_kernel, cfg=cfg),

@@ -84,6 +84,13 @@ def as_gaussians(means, quats, scales, opacities, colors) -> Gaussians:
     return Gaussians(f(means), f(quats), f(scales), f(opacities), f(colors))
 
 
+def check_bwd_groups(groups, tile_size: int) -> None:
+    """ValueError unless ``groups`` (RasterConfig.bwd_groups) is a power of two dividing the tile's pixels."""
+    P = tile_size * tile_size
+    if not isinstance(groups, int) or isinstance(groups, bool) or groups < 1 or groups & (groups - 1) or P % groups:
+        raise ValueError(f"bwd_groups must be a power of two dividing the tile's {P} pixels, got {groups!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class RasterConfig:
     """Static configuration of one rasteriser call (hashable; a ``custom_vjp`` non-differentiable argument),
@@ -103,6 +110,9 @@ class RasterConfig:
     # reductions inside a warp, and a group-sum in XLA afterwards). An experiment of the kernel-v2 work
     # (benchmarks/profile_splat.py --bwd-groups); the XLA path ignores it.
     bwd_groups: int = 1
+
+    def __post_init__(self):
+        check_bwd_groups(self.bwd_groups, self.tile_size)
 
     @property
     def tiles_per_view(self) -> int:
