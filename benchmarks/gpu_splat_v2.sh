@@ -12,8 +12,12 @@
 #
 # Here, once: bash ../shared/gpu/wheels.sh   (fills .whl; carry [".whl"], timeout_s 600)
 # Command:    ROWS=16384x1,65536x8 bash benchmarks/gpu_splat_v2.sh
+# Knobs: ROWS, BUDGET (seconds for the whole command, 560), CHUNKS ("4 8": the chunk sizes profiled), NCU (1: the ncu
+# step; 0 skips it, e.g. to share one call with other work).
 set -u
 ROWS=${ROWS:-16384x1,65536x8}
+CHUNKS=${CHUNKS:-4 8}
+NCU=${NCU:-1}
 BUDGET=${BUDGET:-560}
 OUT=${OUT:-/tmp/gpu_out}
 T0=$(date +%s)
@@ -23,7 +27,7 @@ mkdir -p "$W"
 cap() { local t; t=$(tmo "$1"); [ "$t" -gt "$2" ] && t=$2; echo "$t"; }  # tmo $1, at most $2 s
 pack() { tar -czf "$OUT/splat_v2.tar.gz" -C "$W" . 2>/dev/null; }
 note "start: $(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || echo cpu), rows $ROWS"
-for chunk in 4 8; do
+for chunk in $CHUNKS; do
   for groups in 1 8; do
     tag=c${chunk}_g${groups}
     timeout "$(cap 200 90)" python3 -m benchmarks.profile_splat --rows "$ROWS" --no-tiled --chunk "$chunk" \
@@ -31,7 +35,7 @@ for chunk in 4 8; do
     note "profile $tag rc $? ($(grep -c '^|' "$W/profile_$tag.md" 2>/dev/null || echo 0) table lines)"; pack
   done
 done
-if command -v ncu > /dev/null; then
+if [ "$NCU" = 1 ] && command -v ncu > /dev/null; then
   for groups in 1 8; do
     timeout "$(cap 110 100)" ncu --target-processes all --kernel-name regex:splat_raster --launch-count 3 \
       --section LaunchStats --section Occupancy --section WarpStateStats --section SpeedOfLight \
@@ -40,7 +44,7 @@ if command -v ncu > /dev/null; then
     note "ncu bwd_groups $groups rc $?"; pack
   done
 else
-  note "no ncu"
+  note "ncu skipped (NCU=$NCU, or not installed)"
 fi
 timeout "$(tmo 10)" python3 -m benchmarks.bench_splat --sizes 16384,65536 --scenes 1,8 --budget-s 100 \
   > "$W/bench_splat.log" 2>&1

@@ -83,6 +83,16 @@ class ExpertRunner:
 _CACHE: dict = {}
 
 
+def _fast_options() -> dict | None:
+    """On a CPU, XLA's fast-compile options (``gem3d_jax.train_utils.CPU_FAST_COMPILE``), for programs that run a few
+    times (the pretraining evaluation's ground-truth renders). Collection and the closed-loop evaluation keep XLA's
+    default optimisation: their physics ran 3.5x slower at level 0 (tiny collection, 2026-12-23), and their renders
+    are the datasets' pixels (level 0 changes a few in 10^5 of them, by float rounding)."""
+    from gem3d_jax.train_utils import CPU_FAST_COMPILE
+
+    return dict(CPU_FAST_COMPILE) if jax.default_backend() == "cpu" else None
+
+
 def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
     """A batched function of ``env`` built once per process (``jax.jit(jax.vmap(f))`` unless noted).
 
@@ -90,8 +100,10 @@ def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
              | 'expert' (keys, variations) -> (s0, s1, dense, kfs): an ``ExpertRunner`` (not one jitted program)
              | 'success' (states) | 'render' (states, rig; static height/width) | 'render_rigs' (states, rigs (B,...))
              | 'proprio' (states, keyframe index) | 'render_qpos' (qpos (B,nq), geom_rgba (B,ngeom,4), rig).
+    static ``fast_compile=True``: compiled with XLA's fast-compile options on a CPU (a separate program).
     """
-    k = (id(env), fn_name, tuple(sorted(static.items())))
+    fast = static.pop("fast_compile", False)  # True: on a CPU, XLA's fast-compile options (train_utils)
+    k = (id(env), fn_name, fast, tuple(sorted(static.items())))
     if k in _CACHE:
         return _CACHE[k][1]
     if fn_name == "expert":
@@ -119,6 +131,6 @@ def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
         f = jax.vmap(lambda q, rgba, rig: env.render_qpos(q, rig, h, w, rgba), in_axes=(0, 0, None))
     else:
         raise KeyError(f"unknown rollout function {fn_name!r}")
-    jf = jax.jit(f)
+    jf = jax.jit(f, compiler_options=_fast_options() if fast else None)
     _CACHE[k] = (env, jf)  # keep env alive so id() stays unique
     return jf

@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 from experiments._cli import HelpFormatter
 from experiments.configs import PRESETS
@@ -53,8 +54,16 @@ def main(argv=None) -> int:
     from experiments import prepare
     from gem3d_jax.pretrain import train as train_lib
 
-    prepare.pretrain_data(run)
-    summary = train_lib.train(run)
+    prepare.check_workdir(run)  # a run directory of other settings stops here, before any work
+    # The model's initialiser (one compiled program: ~17 s on 2 cores with an empty compilation cache) is built in
+    # a second thread while the collection runs; XLA compiles each program on one core.
+    pool = ThreadPoolExecutor(1, thread_name_prefix="build-model")
+    try:
+        model = pool.submit(train_lib.build_model, run)
+        prepare.pretrain_data(run)
+        summary = train_lib.train(run, model=model.result())
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
     if summary["already_finished"]:
         print(f"already trained ({summary['steps']} steps); workdir {run.workdir}", flush=True)
     else:

@@ -176,3 +176,43 @@ def test_finished_run_cli_says_already_trained(cli, tmp_path, monkeypatch, capsy
     assert mod.main(["--workdir", str(tmp_path / "w"), "--no-eval"]) == 0
     out = capsys.readouterr().out
     assert "already trained (100 steps)" in out and "nan" not in out
+
+
+def test_compile_ahead_compiles_the_next_phase_in_the_background(toy):
+    """Pretraining's two phases (gem3d_jax.pretrain.train.compile_ahead): the first phase's first call starts
+    compiling the second phase's step for the same shapes in a background thread, once; the compiled program gives
+    what the plain jitted step gives."""
+    from concurrent.futures import Future, ThreadPoolExecutor
+
+    import jax
+    import jax.numpy as jnp
+
+    from gem3d_jax import trainer
+    from gem3d_jax.pretrain.train import compile_ahead
+
+    run, _ = toy
+
+    @jax.jit
+    def half(state, batch, key):  # the "second phase": half the step size
+        g = state.params["w"] - batch["x"].mean(0)
+        return state.replace(step=state.step + 1, params={"w": state.params["w"] - 0.1 * g}), {"loss": jnp.sum(g ** 2)}
+
+    out: dict = {}
+    with ThreadPoolExecutor(1) as pool:
+        first = compile_ahead(run.step_fn, half, pool, out)
+        state = trainer.TrainState(step=jnp.int32(0), params={"w": jnp.zeros(3)}, rest={}, opt_state={})
+        batch, _ = run.batch_for(0)
+        key = jax.random.key(0)
+        s1, m1 = first(state, batch, key)
+        ref1, _ = run.step_fn(state, batch, key)
+        np.testing.assert_array_equal(s1.params["w"], ref1.params["w"])
+        started = out["later"]
+        assert isinstance(started, Future)
+        first(s1, batch, key)
+        assert out["later"] is started  # one background compile, not one per call
+        compiled = started.result(timeout=120)
+    assert isinstance(compiled, jax.stages.Compiled)
+    s2, m2 = compiled(s1, batch, key)
+    r2, n2 = half(s1, batch, key)
+    np.testing.assert_array_equal(s2.params["w"], r2.params["w"])
+    assert float(m2["loss"]) == float(n2["loss"]) and int(s2.step) == 2

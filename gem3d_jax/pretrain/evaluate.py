@@ -14,6 +14,7 @@ Gaussians. We report
 
 from __future__ import annotations
 
+import functools
 import os
 
 import jax
@@ -23,6 +24,7 @@ import numpy as np
 from envs import cameras
 from gem3d_jax import geometry as geo
 from gem3d_jax import metrics as metrics_lib
+from gem3d_jax import train_utils
 from gem3d_jax.pretrain import data as data_lib
 from gem3d_jax.pretrain.train import render_fn_for, restore_model, stage_sizes
 
@@ -64,7 +66,7 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
     render = render_fn_for(run)
     n_final = sizes[-1]
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=train_utils.compiler_options(run.train))  # fast compile on CPU
     def forward(rgb, depth, K, c2w):
         pts, valid = jax.vmap(geo.backproject)(depth, K, c2w)
         p, m, g = predict(model, run, rgb, pts, valid)
@@ -101,7 +103,7 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
         q = jnp.asarray(held.qpos[idx[rows]])
         rgba = (jnp.asarray(held.rgba[idx[rows]]) if held.rgba.shape[1]
                 else jnp.broadcast_to(jnp.asarray(env.mj_model.geom_rgba, jnp.float32), (len(rows), env.mj_model.ngeom, 4)))
-        obs = rollout.compiled(env, "render_qpos", height=hs, width=hs)(q, rgba, rig)
+        obs = rollout.compiled(env, "render_qpos", height=hs, width=hs, fast_compile=True)(q, rgba, rig)
         gts[rows], depths[rows] = np.asarray(obs.rgb), np.asarray(obs.depth)
     F = len(idx)
     masks_px = np.asarray(jax.jit(data_lib.inside_pixels)(

@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -53,8 +55,9 @@ def make_optimizer(run) -> optax.GradientTransformation:
     return optax.adamw(run.train.lr, weight_decay=run.train.weight_decay)
 
 
-def init_state(run):
-    model = build_model(run)
+def init_state(run, model=None):
+    """(model, optimiser, graphdef, train state) of a fresh run; ``model``: an already built ``build_model(run)``."""
+    model = build_model(run) if model is None else model
     opt = make_optimizer(run)
     graphdef, state = losses.init_train_state(model, opt)
     return model, opt, graphdef, state
@@ -90,10 +93,32 @@ def check_episodes(root: str, tasks) -> None:
                                f"experiments.collect, or let the CLI collect them (collect.auto)")
 
 
-def train(run: PretrainRun, *, progress: bool = True, stop_after: int | None = None) -> dict:
+def _spec(x):
+    return jax.ShapeDtypeStruct(x.shape, x.dtype) if isinstance(x, jax.Array) else x
+
+
+def compile_ahead(first: Callable, later: Callable, pool: ThreadPoolExecutor, out: dict) -> Callable:
+    """``first`` (a jitted step), whose first call also starts compiling ``later`` (a jitted step of the same
+    signature) for the same argument shapes in ``pool``: ``out['later']`` is then the Future of its compiled form.
+
+    XLA:CPU compiles one program on one core, so on a CPU the second phase's program (tiny pretraining's rendering
+    step: ~24 s) compiles beside the first phase's compile and steps instead of after them. The arguments are passed
+    as shapes only: the first call donates the state's buffers."""
+    def call(*args):
+        if "later" not in out:
+            specs = jax.tree.map(_spec, args)
+            out["later"] = pool.submit(lambda: later.lower(*specs).compile())
+        return first(*args)
+
+    return call
+
+
+def train(run: PretrainRun, *, progress: bool = True, stop_after: int | None = None, model=None) -> dict:
     """Train (or resume) the run in ``run.workdir`` on the episodes under ``run.data.root`` (collected beforehand:
     ``experiments/`` collects missing ones). ``stop_after``: return after this many steps of this call (tests use it
-    to simulate an interruption). Returns the summary of :func:`gem3d_jax.trainer.run` (without the state)."""
+    to simulate an interruption). ``model``: the freshly initialised ``build_model(run)`` when the caller built it
+    already (the CLI builds it while it collects). Returns the summary of :func:`gem3d_jax.trainer.run` (without the
+    state)."""
     workdir = run.workdir
     ckpt_lib.check_config(workdir, run, ignore=ckpt_lib.RESUME_IGNORE)  # before anything is written
     check_episodes(run.data.root, run.data.tasks)
@@ -112,7 +137,7 @@ def train(run: PretrainRun, *, progress: bool = True, stop_after: int | None = N
     rng = np.random.default_rng(run.train.seed + 1)
     input_views = choices[rng.integers(0, len(choices), size=(T, B))]
 
-    model, opt, graphdef, state = init_state(run)
+    model, opt, graphdef, state = init_state(run, model)
     render_fn = render_fn_for(run)
     if mesh.devices.size > 1:
         render_fn = parallel.sharded_render(render_fn, mesh)
@@ -123,15 +148,24 @@ def train(run: PretrainRun, *, progress: bool = True, stop_after: int | None = N
         cfg, loss_fn, delta = run.baseline, baseline_loss, 0
         use_views = True
     steps: dict = {}
+    ahead: dict = {}  # {'later': Future of the compiled rendering step}, started by the geometry step's first call
+    pool = ThreadPoolExecutor(1, thread_name_prefix="compile-ahead")
+
+    def jitted(render: bool):
+        raw = losses.make_train_step(graphdef, opt, cfg, render_fn, render, loss_fn=loss_fn, jit=False)
+        return parallel.shard_step(raw, mesh, compiler_options=train_utils.compiler_options(run.train))
 
     def step_for(step: int):
         render = use_views and step >= delta  # geometry only for the first render_delta steps
+        if render and isinstance(ahead.get("later"), Future):
+            steps[True] = ahead.pop("later").result()  # compiled beside the geometry phase (errors surface here)
         if render not in steps:
-            raw = losses.make_train_step(graphdef, opt, cfg, render_fn, render, loss_fn=loss_fn, jit=False)
-            steps[render] = parallel.shard_step(raw, mesh, compiler_options=train_utils.compiler_options(run.train))
+            steps[render] = jitted(render)
+            if not render and use_views and delta < T and stop_after is None:
+                steps[render] = compile_ahead(steps[render], jitted(True), pool, ahead)
         return steps[render]
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=train_utils.compiler_options(run.train))
     def get_batch(frame_ids, in_views):
         b = data_lib.make_batch(dev, frame_ids, in_views, sup, bounds)
         return data_lib.split_gt(b, sizes)
@@ -154,10 +188,13 @@ def train(run: PretrainRun, *, progress: bool = True, stop_after: int | None = N
     if progress and mesh.devices.size > 1:
         print(parallel.describe(mesh, run.train.batch_size), flush=True)
     save = set(range(run.train.ckpt_every, T + 1, run.train.ckpt_every)) | {T}
-    out = trainer.run(workdir=workdir, state=state, mesh=mesh, total_steps=T, step_for=step_for, batch_for=batch_for,
-                      key=parallel.put_replicated(jax.random.key(run.train.seed), mesh), save_steps=save,
-                      log_every=run.train.log_every, scenes_of=scenes_of, validate=validate, postfix=postfix,
-                      desc=f"pretrain {run.method}", progress=progress, stop_after=stop_after)
+    try:
+        out = trainer.run(workdir=workdir, state=state, mesh=mesh, total_steps=T, step_for=step_for,
+                          batch_for=batch_for, key=parallel.put_replicated(jax.random.key(run.train.seed), mesh),
+                          save_steps=save, log_every=run.train.log_every, scenes_of=scenes_of, validate=validate,
+                          postfix=postfix, desc=f"pretrain {run.method}", progress=progress, stop_after=stop_after)
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
     state = out.pop("state")
     export = os.path.join(workdir, "export", "params.npz")
     if int(state.step) == T and not os.path.exists(export):
