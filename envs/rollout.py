@@ -14,7 +14,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from envs.world import Dense, KeyframeAction, State, TabletopEnv
+from envs.world import Dense, KeyframeAction, State, TabletopEnv, physics_options
 
 
 def enable_compilation_cache(path: str | None = None) -> str:
@@ -85,9 +85,8 @@ _CACHE: dict = {}
 
 def _fast_options() -> dict | None:
     """On a CPU, XLA's fast-compile options (``gem3d_jax.train_utils.CPU_FAST_COMPILE``), for programs that run a few
-    times (the pretraining evaluation's ground-truth renders). Collection and the closed-loop evaluation keep XLA's
-    default optimisation: their physics ran 3.5x slower at level 0 (tiny collection, 2026-12-23), and their renders
-    are the datasets' pixels (level 0 changes a few in 10^5 of them, by float rounding)."""
+    times (the pretraining evaluation's ground-truth renders). Everything else keeps XLA's defaults
+    (``envs.world.physics_options``)."""
     from gem3d_jax.train_utils import CPU_FAST_COMPILE
 
     return dict(CPU_FAST_COMPILE) if jax.default_backend() == "cpu" else None
@@ -100,7 +99,8 @@ def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
              | 'expert' (keys, variations) -> (s0, s1, dense, kfs): an ``ExpertRunner`` (not one jitted program)
              | 'success' (states) | 'render' (states, rig; static height/width) | 'render_rigs' (states, rigs (B,...))
              | 'proprio' (states, keyframe index) | 'render_qpos' (qpos (B,nq), geom_rgba (B,ngeom,4), rig).
-    static ``fast_compile=True``: compiled with XLA's fast-compile options on a CPU (a separate program).
+    static ``fast_compile=True``: compiled with XLA's fast-compile options on a CPU (a separate program); otherwise
+    with ``envs.world.physics_options()``.
     """
     fast = static.pop("fast_compile", False)  # True: on a CPU, XLA's fast-compile options (train_utils)
     k = (id(env), fn_name, fast, tuple(sorted(static.items())))
@@ -131,6 +131,6 @@ def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
         f = jax.vmap(lambda q, rgba, rig: env.render_qpos(q, rig, h, w, rgba), in_axes=(0, 0, None))
     else:
         raise KeyError(f"unknown rollout function {fn_name!r}")
-    jf = jax.jit(f, compiler_options=_fast_options() if fast else None)
+    jf = jax.jit(f, compiler_options=_fast_options() if fast else physics_options())
     _CACHE[k] = (env, jf)  # keep env alive so id() stays unique
     return jf

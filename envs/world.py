@@ -51,6 +51,18 @@ from gem3d_jax.geometry.quaternion import quat_angle_between, quat_canonical, qu
 STOPPED_VELOCITY = 0.1
 
 
+def physics_options() -> dict | None:
+    """XLA options of an env's compiled programs (envs.rollout's physics and ray-cast renders, and
+    ``TabletopEnv.batched``): on a CPU, XLA's defaults stated explicitly (``gem3d_jax.train_utils.CPU_DEFAULT_COMPILE``),
+    so that a process-wide fast-compile flag (the test suite sets one: tests/conftest.py) leaves them as every run has
+    them: a tiny collection's physics ran 3.5x slower at level 0, and at level 0 its trajectories and a few in 10^5
+    of its pixels differ by float rounding (the collected data would then differ from a user's). None on other
+    backends. Without such a flag these options change nothing."""
+    from gem3d_jax.train_utils import CPU_DEFAULT_COMPILE
+
+    return dict(CPU_DEFAULT_COMPILE) if jax.default_backend() == "cpu" else None
+
+
 @dataclasses.dataclass(frozen=True)
 class WorldConfig:
     """Physics and controller settings shared by every task."""
@@ -391,5 +403,5 @@ class TabletopEnv:
 
     # ---------------------------------------------------------------- batching helpers
     def batched(self, fn: Callable, *static) -> Callable:
-        """``jax.jit(jax.vmap(fn))`` over the leading axis of every argument."""
-        return jax.jit(jax.vmap(fn))
+        """``jax.jit(jax.vmap(fn))`` over the leading axis of every argument (physics: ``physics_options()``)."""
+        return jax.jit(jax.vmap(fn), compiler_options=physics_options())

@@ -194,9 +194,9 @@ def policy_preset(name: str) -> PolicyRun:
             collect=CollectConfig(episodes=20, height=64, width=64, batch_size=20),
             # checkpoints every 20% so that a killed run (a CPU run of hours) resumes; the table evaluates only the
             # 80% and final ones
-            # fast_compile off: on 2 CPU cores a batch-8 step (PerAct) takes 3.2 s at XLA's default optimisation
-            # against 5.5 s at level 0, for 8 s more compiling (measured 2026-12-23); over 3,000 steps that is ~2 h.
-            # tiny keeps level 0: its 300 cheap steps train in 73 s with it and 83 s without (compile dominates).
+            # fast_compile off (the policies' default): on 2 CPU cores a batch-8 step (PerAct) takes 3.2 s at XLA's
+            # default optimisation against 5.5 s at level 0, for 8 s more compiling (measured 2026-12-23); over 3,000
+            # steps that is ~2 h. (Until 2026-12-23 the policy step ignored the field and always compiled so.)
             train=PolicyTrainConfig(steps=3000, batch_size=8, log_every=50, save_fractions=(0.2, 0.4, 0.6, 0.8, 1.0),
                                     fast_compile=False),
             eval=EvalConfig(episodes=25, max_keyframes=10, shifts=("none", "moderate", "large"), batch_size=25),

@@ -110,8 +110,15 @@ def build_module(ctor: Callable[[], Any]) -> Any:
     return nnx.merge(graphdef, state)
 
 
+# XLA:CPU's own defaults, stated explicitly where a program must keep them even when XLA_FLAGS asks for the fast
+# level process-wide (the test suite does: tests/conftest.py): the MJX physics (envs.world.physics_options) and the
+# train steps whose config turns fast_compile off.
+CPU_DEFAULT_COMPILE = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitters": True}
+
+
 def compiler_options(train_cfg) -> dict | None:
-    """XLA options for the train step: the fast-compile set on CPU when ``train_cfg.fast_compile`` is on."""
-    if getattr(train_cfg, "fast_compile", False) and jax.default_backend() == "cpu":
-        return dict(CPU_FAST_COMPILE)
-    return None
+    """XLA options for the train step on a CPU: the fast-compile set when ``train_cfg.fast_compile`` is on, else XLA's
+    defaults (explicitly, so a process-wide XLA_FLAGS does not change them); None on other backends."""
+    if jax.default_backend() != "cpu":
+        return None
+    return dict(CPU_FAST_COMPILE if getattr(train_cfg, "fast_compile", False) else CPU_DEFAULT_COMPILE)

@@ -265,7 +265,9 @@ class PolicyTrainConfig(Checked):
     steps: int = 3000
     batch_size: int = 1  # per device (paper: 1); the global batch is batch_size x devices
     devices: int = 0  # data-parallel devices; 0 = all visible
-    fast_compile: bool = True  # on CPU only: XLA backend optimisation level 0 (compiles ~5x faster)
+    # on CPU only: XLA optimisation level 0 (faster compiles, slower steps). Off: the tiny policy's 300 steps trained
+    # in 146 s at level 0 against 84 s at XLA's default (2 cores, back to back, 2026-12-23)
+    fast_compile: bool = False
     seed: int = 0
     log_every: int = 10
     save_fractions: tuple[float, ...] = (0.8, 1.0)  # paper: evaluate the 80% and the final checkpoints

@@ -104,7 +104,8 @@ def train(run: PolicyRun, *, progress: bool = True, stop_after: int | None = Non
     model = build_policy(run, extractor)
     graphdef, state = ts_lib.init_train_state(model, cfg)
     mesh = parallel.make_mesh(run.train.devices or None)
-    step_fn = parallel.shard_policy_step(ts_lib.make_train_step(graphdef, cfg, teacher), mesh)
+    step_fn = parallel.shard_policy_step(ts_lib.make_train_step(graphdef, cfg, teacher), mesh,
+                                         compiler_options=train_utils.compiler_options(run.train))
 
     table = data_lib.load_transitions(run.data, tok, sup_views=cfg.aux != "none")
     dev = table.device_arrays()
@@ -117,7 +118,8 @@ def train(run: PolicyRun, *, progress: bool = True, stop_after: int | None = Non
                   flush=True)
     N = table.num_transitions
     batch_fn = jax.jit(lambda ids: data_lib.make_batch(dev, ids, with_next=cfg.uses_teacher,
-                                                       with_next_sup=cfg.aux == "manigaussian"))
+                                                       with_next_sup=cfg.aux == "manigaussian"),
+                       compiler_options=train_utils.compiler_options(run.train))
     T, B = run.train.steps, parallel.global_batch_size(run.train.batch_size, mesh)
     data_key = jax.random.fold_in(jax.random.key(run.train.seed), 7)
 
