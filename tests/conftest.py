@@ -20,9 +20,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("GEM3D_PROGRESS", "0")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # The suite compiles far more than it runs: most of its programs run a few times. Unless XLA_FLAGS already sets the
-# level, XLA:CPU compiles them at its fast level (gem3d_jax.train_utils.CPU_FAST_COMPILE, as the tiny train steps
-# do in every run), in the test processes and the CLIs and notebooks they start; the MJX physics keeps XLA's default
-# level (envs.rollout.PHYSICS_OPTIONS), since the tests that collect episodes run it for thousands of steps.
+# level, XLA:CPU compiles them at its fast level (gem3d_jax.train_utils.CPU_FAST_COMPILE, as the tiny pretraining
+# step does in every run), in the test processes and the CLIs and notebooks they start. The env's physics and renders
+# (envs.world.physics_options) and the train steps whose config turns fast_compile off keep XLA's defaults: the
+# tests that collect episodes run the physics for thousands of steps, and the collected data stay a user's.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
                                " --xla_cpu_use_fusion_emitters=false").strip()

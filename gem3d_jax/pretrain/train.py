@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
 import jax
@@ -157,7 +157,7 @@ def train(run: PretrainRun, *, progress: bool = True, stop_after: int | None = N
 
     def step_for(step: int):
         render = use_views and step >= delta  # geometry only for the first render_delta steps
-        if render and isinstance(ahead.get("later"), Future):
+        if render and "later" in ahead:
             steps[True] = ahead.pop("later").result()  # compiled beside the geometry phase (errors surface here)
         if render not in steps:
             steps[render] = jitted(render)
