@@ -211,7 +211,7 @@ class Setup:
         from gem3d_jax.policy import train_step as ts_lib
         from gem3d_jax.policy.model import PolicyModel, count_params
         from gem3d_jax.pretrain.model import Extractor3D
-        from gem3d_jax.train_utils import CPU_FAST_COMPILE
+        from gem3d_jax.train_utils import cpu_compile_options
 
         self.args = args
         self.pre_run = configs.pretrain_preset(args.preset)
@@ -219,7 +219,7 @@ class Setup:
         self.cfg = self.pol_run.policy
         if self.cfg.action_head != "discrete":
             raise SystemExit("the stage split covers action_head='discrete' (the paper's PerAct heads) only")
-        self.options = dict(CPU_FAST_COMPILE) if jax.default_backend() == "cpu" else None
+        self.options = cpu_compile_options(fast=True)
         variants = {"main": self.cfg}
         for v in args.variants:
             if v == "none":

@@ -83,15 +83,6 @@ class ExpertRunner:
 _CACHE: dict = {}
 
 
-def _fast_options() -> dict | None:
-    """On a CPU, XLA's fast-compile options (``gem3d_jax.train_utils.CPU_FAST_COMPILE``), for programs that run a few
-    times (the pretraining evaluation's ground-truth renders). Everything else keeps XLA's defaults
-    (``envs.world.physics_options``)."""
-    from gem3d_jax.train_utils import CPU_FAST_COMPILE
-
-    return dict(CPU_FAST_COMPILE) if jax.default_backend() == "cpu" else None
-
-
 def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
     """A batched function of ``env`` built once per process (``jax.jit(jax.vmap(f))`` unless noted).
 
@@ -131,6 +122,12 @@ def compiled(env: TabletopEnv, fn_name: str, **static) -> Callable:
         f = jax.vmap(lambda q, rgba, rig: env.render_qpos(q, rig, h, w, rgba), in_axes=(0, 0, None))
     else:
         raise KeyError(f"unknown rollout function {fn_name!r}")
-    jf = jax.jit(f, compiler_options=_fast_options() if fast else physics_options())
+    if fast:  # programs that run a few times (the pretraining evaluation's ground-truth renders)
+        from gem3d_jax.train_utils import cpu_compile_options
+
+        opts = cpu_compile_options(fast=True)
+    else:
+        opts = physics_options()
+    jf = jax.jit(f, compiler_options=opts)
     _CACHE[k] = (env, jf)  # keep env alive so id() stays unique
     return jf

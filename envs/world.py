@@ -58,9 +58,9 @@ def physics_options() -> dict | None:
     them: a tiny collection's physics ran 3.5x slower at level 0, and at level 0 its trajectories and a few in 10^5
     of its pixels differ by float rounding (the collected data would then differ from a user's). None on other
     backends. Without such a flag these options change nothing."""
-    from gem3d_jax.train_utils import CPU_DEFAULT_COMPILE
+    from gem3d_jax.train_utils import cpu_compile_options
 
-    return dict(CPU_DEFAULT_COMPILE) if jax.default_backend() == "cpu" else None
+    return cpu_compile_options(fast=False)
 
 
 @dataclasses.dataclass(frozen=True)

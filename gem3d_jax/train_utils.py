@@ -105,8 +105,7 @@ def build_module(ctor: Callable[[], Any]) -> Any:
     from flax import nnx
 
     graphdef, _ = nnx.split(nnx.eval_shape(ctor))
-    opts = dict(CPU_FAST_COMPILE) if jax.default_backend() == "cpu" else None
-    state = jax.jit(lambda: nnx.state(ctor()), compiler_options=opts)()
+    state = jax.jit(lambda: nnx.state(ctor()), compiler_options=cpu_compile_options(fast=True))()
     return nnx.merge(graphdef, state)
 
 
@@ -116,9 +115,14 @@ def build_module(ctor: Callable[[], Any]) -> Any:
 CPU_DEFAULT_COMPILE = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitters": True}
 
 
-def compiler_options(train_cfg) -> dict | None:
-    """XLA options for the train step on a CPU: the fast-compile set when ``train_cfg.fast_compile`` is on, else XLA's
-    defaults (explicitly, so a process-wide XLA_FLAGS does not change them); None on other backends."""
+def cpu_compile_options(fast: bool) -> dict | None:
+    """On a CPU backend: ``CPU_FAST_COMPILE`` when ``fast``, else ``CPU_DEFAULT_COMPILE`` (XLA's defaults, explicitly,
+    so a process-wide XLA_FLAGS does not change them); None on other backends."""
     if jax.default_backend() != "cpu":
         return None
-    return dict(CPU_FAST_COMPILE if getattr(train_cfg, "fast_compile", False) else CPU_DEFAULT_COMPILE)
+    return dict(CPU_FAST_COMPILE if fast else CPU_DEFAULT_COMPILE)
+
+
+def compiler_options(train_cfg) -> dict | None:
+    """XLA options for a run's train step: ``cpu_compile_options(train_cfg.fast_compile)``."""
+    return cpu_compile_options(bool(getattr(train_cfg, "fast_compile", False)))
