@@ -49,9 +49,12 @@ def _preset_D() -> int:
     return policy_preset("tiny").policy.D
 
 
-def make_agent(kind: str, checkpoint: str | None, env, D: int | None = None, step: int | None = None):
+def make_agent(kind: str, checkpoint: str | None, env, D: int | None = None, step: int | None = None,
+               oracle_parts: tuple = ()):
+    """The agent of ``--agent``; with ``oracle_parts`` (policy only) a MixedAgent whose named action parts are the
+    oracle's."""
     from envs import workspace
-    from gem3d_jax.policy.agent import Agent, OracleAgent, RandomAgent
+    from gem3d_jax.policy.agent import Agent, MixedAgent, OracleAgent, RandomAgent
 
     if kind == "policy":
         if not checkpoint:
@@ -61,6 +64,9 @@ def make_agent(kind: str, checkpoint: str | None, env, D: int | None = None, ste
             while len(_AGENTS) >= _MAX_AGENTS:
                 _AGENTS.pop(next(iter(_AGENTS)))
             _AGENTS[k] = Agent.load(checkpoint, step)
+        if oracle_parts:
+            pol = _AGENTS[k]
+            return MixedAgent(pol, OracleAgent(env, pol.cfg.bounds_array, pol.cfg.D), oracle_parts)
         return _AGENTS[k]
     if kind == "oracle":
         return OracleAgent(env, workspace.bounds_array(), D or _preset_D())
@@ -71,18 +77,19 @@ def make_agent(kind: str, checkpoint: str | None, env, D: int | None = None, ste
 
 def evaluate_checkpoint(checkpoint, task, shift="none", *, episodes=10, max_keyframes=25, batch_size=16, seed=1000,
                         step=None, agent="policy", D=None, height=None, width=None, strip=None, show=4,
-                        elevation=0.0, distance=0.0) -> dict:
+                        elevation=0.0, distance=0.0, oracle_parts=()) -> dict:
     """One evaluation: ``episodes`` episodes of ``task`` (env seed ``seed``) under one camera shift.
 
     ``shift``: 'none' | 'moderate' | 'large' (azimuths sampled per episode) or an azimuth in degrees (number or
     numeric string); ``elevation`` (deg) and ``distance`` (m) add the same elevation / distance shift to every
-    episode (envs/viewshift.py). Returns a JSON-able dict: success, 95% Wilson ci_low / ci_high, per-episode
-    ``successes`` (0/1), azimuths, wall_s and the settings."""
+    episode (envs/viewshift.py). ``oracle_parts`` (a subset of trans, rot, grip, coll; policy only): those parts of
+    each action are the oracle's (gem3d_jax.policy.agent.MixedAgent), to tell which head fails. Returns a JSON-able
+    dict: success, 95% Wilson ci_low / ci_high, per-episode ``successes`` (0/1), azimuths, wall_s and the settings."""
     from gem3d_jax.evaluation import run_episodes, write_strip
 
     t0 = time.perf_counter()
     env = load_env(task)
-    ag = make_agent(agent, checkpoint, env, D, step)
+    ag = make_agent(agent, checkpoint, env, D, step, tuple(oracle_parts))
     if height is None:
         height = width = _image_size(checkpoint) if agent == "policy" else 64
     shift_v = float(shift) if _is_number(shift) else shift
@@ -94,7 +101,8 @@ def evaluate_checkpoint(checkpoint, task, shift="none", *, episodes=10, max_keyf
         write_strip(strip, r.frames, f"{task} shift={shift}: success {r.rate:.2f}")
     lo, hi = r.interval
     return {"task": task, "shift": str(shift), "elevation": float(elevation), "distance": float(distance),
-            "agent": agent, "checkpoint": checkpoint, "step": getattr(ag, "step", None),
+            "agent": agent, "oracle_parts": list(oracle_parts), "checkpoint": checkpoint,
+            "step": getattr(ag, "step", None),
             "episodes": int(len(r.successes)), "success": r.rate, "ci_low": lo, "ci_high": hi,
             "successes": [int(x) for x in r.successes], "seed": int(seed), "max_keyframes": int(max_keyframes),
             "mean_keyframes": float(r.steps.mean()), "azimuths": r.azimuths.tolist(),
@@ -130,6 +138,9 @@ def parse(argv):
     a("--labels", default=None, help="comma list of names for the checkpoints' panels (default: folder names)")
     a("--step", type=int, default=None, help="checkpoint step (default: latest)")
     a("--agent", default="policy", choices=["policy", "oracle", "random"], help="default: %(default)s")
+    a("--oracle-parts", default="",
+      help="comma list of action parts the oracle gives instead of the policy (trans, rot, grip, coll): which "
+           "head's errors fail the episodes (default: none)")
     a("--task", required=True)
     a("--shift", default="none", choices=["none", "moderate", "large"],
       help="azimuth level, sampled per episode (default: %(default)s)")
@@ -170,6 +181,14 @@ def check_args(args, ckpts) -> None:
     from gem3d_jax.evaluation import check_arguments
 
     task_class(args.task)  # UnknownNameError listing the tasks
+    from gem3d_jax.policy.agent import MIXABLE_PARTS
+
+    parts = [x for x in args.oracle_parts.split(",") if x]
+    bad = [x for x in parts if x not in MIXABLE_PARTS]
+    if bad:
+        raise ConfigError("--oracle-parts", args.oracle_parts, f"must be a comma list of {sorted(MIXABLE_PARTS)}")
+    if parts and args.agent != "policy":
+        raise ConfigError("--oracle-parts", args.oracle_parts, "applies to --agent policy only")
     if args.agent == "policy":
         for ck in ckpts:
             if not ck:
@@ -205,7 +224,8 @@ def main(argv=None) -> int:
 
     enable_compilation_cache()
     kw = dict(episodes=args.episodes, max_keyframes=args.max_keyframes, batch_size=args.batch_size, seed=args.seed,
-              step=args.step, agent=args.agent, D=args.D, height=args.height)
+              step=args.step, agent=args.agent, D=args.D, height=args.height,
+              oracle_parts=tuple(x for x in args.oracle_parts.split(",") if x))
     labels = [s for s in (args.labels or "").split(",") if s] or [os.path.basename(os.path.normpath(c or args.agent))
                                                                   for c in ckpts]
     if len(labels) != len(ckpts):

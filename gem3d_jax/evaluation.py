@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import cameras, rollout, viewshift
+from envs import cameras, episodes, rollout, viewshift
 from gem3d_jax import config as config_lib
 from gem3d_jax.errors import ConfigError, InputError
 from gem3d_jax.geometry.camera import Rig
@@ -117,6 +117,22 @@ def _finite_state(s) -> jax.Array:
     return jnp.all(jnp.isfinite(q), -1) & jnp.all(jnp.isfinite(v), -1)
 
 
+@jax.jit
+def as_stored(rgb: jax.Array, depth: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """rgb (..., 3) in [0, 1] and depth (...) metres -> the same at the resolution a demonstration stores them
+    (envs/collect.py, envs/episodes.py): rgb in 8 bits, depth in steps of ``episodes.DEPTH_SCALE`` (0.1 mm).
+
+    A policy is trained on stored frames, so the closed loop feeds it the camera's image at that resolution too.
+    Without this the float render differs from the stored one by < 0.5 / 255 and < 0.05 mm, and that mattered: at the
+    presets' voxel sizes the table top (z = 0) lies on a voxel boundary, so sub-millimetre depth changes move table
+    points between two voxel layers, and a tiny policy's gripper logits flipped sign on its own training layouts
+    (results/policy_learning.md, "train / evaluation parity").
+    """
+    q_rgb = jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0) / 255.0
+    q_depth = jnp.round(depth / episodes.DEPTH_SCALE) * jnp.float32(episodes.DEPTH_SCALE)
+    return q_rgb.astype(rgb.dtype), q_depth.astype(depth.dtype)
+
+
 @jax.jit  # one program over the state's ~90 leaves (eagerly: one dispatch, and on a cold cache one compile, each)
 def _select(done, old, new):
     return jax.tree.map(lambda a, b: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), old, new)
@@ -159,9 +175,9 @@ def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, sh
         for k in range(max_keyframes):
             obs = render(s, rigs)
             _check_step(ids, k, "rendered frame", obs.rgb[:n], obs.depth[:n])
-            rgb = obs.rgb[:, 0]
-            frames.append(np.asarray(jnp.clip(rgb * 255, 0, 255).astype(jnp.uint8))[: min(show, B)])
-            o = {"rgb": rgb, "depth": obs.depth[:, 0], "K": rigs.K[:, 0], "cam2world": rigs.cam2world[:, 0],
+            rgb, depth = as_stored(obs.rgb[:, 0], obs.depth[:, 0])
+            frames.append(np.asarray(jnp.round(rgb * 255).astype(jnp.uint8))[: min(show, B)])
+            o = {"rgb": rgb, "depth": depth, "K": rigs.K[:, 0], "cam2world": rigs.cam2world[:, 0],
                  "proprio": proprio(s, jnp.float32(k)), "lang_ids": ids_np, "lang_mask": mask_np}
             # A trained agent's outputs are committed to its parameters' device, and jit keys its compiled programs
             # on committedness: executing them directly compiled the MJX physics twice more (committed action,

@@ -72,6 +72,8 @@ CLI_CASES = [
     ("evaluate", ["--agent", "oracle", "--task", "meat_on_grill", "--height", "8"], "--height=8"),
     ("evaluate", ["--task", "meat_on_grill"], "--checkpoint=None: is required for --agent policy"),
     ("evaluate", ["--agent", "oracle", "--task", "nope"], "task='nope'"),
+    ("evaluate", ["--checkpoint", POL, "--task", "meat_on_grill", "--oracle-parts", "yaw"], "--oracle-parts='yaw'"),
+    ("evaluate", ["--agent", "oracle", "--task", "meat_on_grill", "--oracle-parts", "rot"], "applies to --agent policy"),
     ("fit", ["--checkpoint", PRE], "is a pretraining run directory"),
     ("fit", ["--checkpoint", POL, "--steps", "7"], "--steps=[7]: must be saved steps"),
     ("table", ["--preset", "huge"], "--preset='huge'"),

@@ -8,7 +8,7 @@ import pytest
 import envs
 from envs import cameras, workspace
 from gem3d_jax import evaluation
-from gem3d_jax.policy.agent import Agent, OracleAgent, RandomAgent
+from gem3d_jax.policy.agent import Agent, MixedAgent, OracleAgent, RandomAgent
 
 from conftest import POLICY_TASK
 
@@ -20,6 +20,23 @@ def test_wilson_interval():
     assert lo == 0.0 and 0.25 < hi < 0.35
     lo, hi = evaluation.wilson_interval(50, 100)
     assert abs(lo - 0.404) < 2e-3 and abs(hi - 0.596) < 2e-3
+
+
+def test_closed_loop_observations_are_quantised_as_the_dataset_stores_them():
+    """The evaluator feeds the policy frames at the stored resolution (8-bit rgb, 0.1 mm depth steps): the float
+    render and the stored frame differ by less than a quantisation step, which moved table points across a voxel
+    boundary and flipped a trained policy's gripper."""
+    from envs import episodes
+
+    rng = np.random.default_rng(0)
+    rgb = rng.uniform(-0.01, 1.01, (2, 8, 8, 3)).astype(np.float32)
+    depth = rng.uniform(0.0, 2.0, (2, 8, 8)).astype(np.float32)
+    depth[0, 0, 0] = 0.0  # no hit stays no hit
+    q_rgb, q_depth = map(np.asarray, evaluation.as_stored(rgb, depth))
+    stored_rgb = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)  # envs/collect.py
+    np.testing.assert_allclose(q_rgb, stored_rgb.astype(np.float32) / 255.0, atol=1e-6)
+    np.testing.assert_allclose(q_depth, episodes.decode_depth(episodes.encode_depth(depth)), atol=1e-7)
+    assert q_depth[0, 0, 0] == 0.0 and not np.allclose(q_depth, depth, atol=1e-6)
 
 
 def test_episode_rigs_are_seeded_shifts():
@@ -79,6 +96,29 @@ def test_policy_evaluation_is_deterministic(tiny):
     b = evaluation.run_episodes(env, agent, **kw)
     assert np.array_equal(a.actions, b.actions) and np.array_equal(a.successes, b.successes)
     assert np.array_equal(a.azimuths, b.azimuths) and np.all(np.abs(a.azimuths) <= 30)
+
+
+def test_mixed_agent_takes_the_named_parts_from_the_oracle(tiny):
+    """MixedAgent (the oracle-parts diagnostic): with the position taken from the oracle the executed keyframes are
+    the oracle's positions; with only the rotation taken, the first keyframe's position is the policy's own."""
+    env = envs.load(POLICY_TASK)
+    policy = Agent.load(tiny["policy"])
+    D = policy.cfg.D
+    kw = dict(task=POLICY_TASK, instruction_of=env.instruction, num_episodes=B, height=32, width=32, max_keyframes=2,
+              batch_size=B, seed=11)
+    oracle = evaluation.run_episodes(env, OracleAgent(env, workspace.bounds_array(), D), **kw)
+    own = evaluation.run_episodes(env, policy, **kw)
+    trans = evaluation.run_episodes(env, MixedAgent(policy, OracleAgent(env, workspace.bounds_array(), D),
+                                                    ("trans",)), **kw)
+    rot = evaluation.run_episodes(env, MixedAgent(policy, OracleAgent(env, workspace.bounds_array(), D), ("rot",)),
+                                  **kw)
+    np.testing.assert_allclose(trans.actions, oracle.actions, atol=1e-6)
+    np.testing.assert_allclose(rot.actions[:, 0], own.actions[:, 0], atol=1e-6)
+    assert not np.allclose(own.actions[:, 0], oracle.actions[:, 0], atol=1e-3)  # the two sources differ
+    with pytest.raises(ValueError, match="subset of"):
+        MixedAgent(policy, OracleAgent(env, workspace.bounds_array(), D), ("yaw",))
+    with pytest.raises(ValueError, match="must match"):
+        MixedAgent(policy, OracleAgent(env, workspace.bounds_array(), D + 4), ("rot",))
 
 
 def test_a_diverged_episode_ends_as_a_failure_and_spares_the_others(tiny, monkeypatch):

@@ -181,6 +181,41 @@ class OracleAgent:
         return jax.tree.map(lambda x: x[:, k], self._kfs)
 
 
+MIXABLE_PARTS = {"trans": "pos", "rot": "quat", "grip": "gripper_open", "coll": "ignore_collisions"}
+
+
+class MixedAgent:
+    """A trained policy whose chosen action parts come from the oracle instead: a diagnostic of which head's errors
+    fail the episodes. ``parts`` is a subset of ``MIXABLE_PARTS`` (trans = the position, rot = the orientation,
+    grip = the gripper's open flag, coll = the collision flag).
+
+    The oracle's part is its keyframe of the same index (the expert's plan from the state at reset, quantised at the
+    policy's D): where the policy repeats or skips a step of the task the two fall out of step, which is part of
+    what such an episode measures. With every part replaced it is the oracle; with none, the policy.
+    """
+
+    def __init__(self, policy: Agent, oracle: OracleAgent, parts: Sequence[str]):
+        bad = [p for p in parts if p not in MIXABLE_PARTS]
+        if bad or not parts:
+            raise ValueError(f"oracle parts must be a non-empty subset of {sorted(MIXABLE_PARTS)}, got {list(parts)}")
+        if oracle.D != policy.cfg.D or not np.allclose(np.asarray(oracle.bounds), policy.cfg.bounds_array, atol=1e-6):
+            raise ValueError(f"the oracle quantises at D={oracle.D} in bounds {np.asarray(oracle.bounds).tolist()}, the "
+                             f"policy at D={policy.cfg.D} in {policy.cfg.bounds_array.tolist()}: they must match")
+        self.policy, self.oracle, self.parts = policy, oracle, tuple(parts)
+        self.step = policy.step
+
+    def encode_instructions(self, sentences: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        return self.policy.encode_instructions(sentences)
+
+    def begin(self, states) -> None:
+        self.oracle.begin(states)
+
+    def act(self, obs: dict, *, keyframe_index: int, **_) -> KeyframeAction:
+        mine = self.policy.act(obs)
+        theirs = self.oracle.act(obs, keyframe_index=keyframe_index)
+        return mine.replace(**{MIXABLE_PARTS[p]: getattr(theirs, MIXABLE_PARTS[p]) for p in self.parts})
+
+
 class RandomAgent:
     """Uniform random keyframes in the discrete action space (voxel, Euler bins, gripper, collision)."""
 

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# One GPU call (issue 12): does closed-loop success of the `small` PerAct policy (no teacher) grow with training
+# steps? Per task: collect its 20 demonstrations, train STEPS steps (the cosine schedule spans all of them), save at
+# the fractions FRACS, and evaluate every saved checkpoint on EPISODES train-view episodes (env seed 1000, layouts
+# disjoint from the demonstrations'). Each step runs under a timeout inside BUDGET; whatever finished comes back in
+# $OUT/steps.tar.gz (eval JSONs, logs, each run's config.json and metrics.jsonl; no checkpoints) and timeline.txt.
+#   command: STEPS=15000 TASKS=meat_on_grill,open_jar,phone_on_base bash benchmarks/gpu_policy_steps.sh
+#   carry:   [".whl"]                                                   timeout_s: 600
+# Knobs: TASKS, STEPS (15000), FRACS (0.2,0.6,1.0), EPISODES (25), BUDGET (seconds for the whole command, 560),
+# POLICY_ARGS (extra overrides of every policy run, e.g. "--policy.lr 3e-3").
+set -u
+TASKS=${TASKS:-meat_on_grill,open_jar,phone_on_base}
+STEPS=${STEPS:-15000}
+FRACS=${FRACS:-0.2,0.6,1.0}
+EPISODES=${EPISODES:-25}
+BUDGET=${BUDGET:-560}
+POLICY_ARGS=${POLICY_ARGS:-}
+OUT=${OUT:-/tmp/gpu_out}
+T0=$(date +%s)
+. benchmarks/gpu_env.sh  # time helpers, timeline, environment (the wheels carried in .whl)
+W=/tmp/policy_steps
+mkdir -p "$W"
+pack() { tar -czf "$OUT/steps.tar.gz" -C "$W" --exclude=ckpt . 2>/dev/null; }
+note "start: $(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || echo cpu), tasks $TASKS, $STEPS steps"
+SAVED=$(python3 -c "import sys; print(' '.join(str(round(float(f) * int(sys.argv[1]))) for f in sys.argv[2].split(',')))" \
+        "$STEPS" "$FRACS")
+for t in ${TASKS//,/ }; do
+  [ "$(left)" -lt 120 ] && { note "no time left for $t"; break; }
+  wd=$W/$t
+  # shellcheck disable=SC2086
+  timeout "$(tmo 60)" python3 -m experiments.policy --preset small --task "$t" --workdir "$wd" --no-eval \
+      --policy.distill none --train.steps "$STEPS" --policy.total_steps "$STEPS" --train.save_fractions "$FRACS" \
+      $POLICY_ARGS > "$W/train_$t.log" 2>&1
+  note "$t: training rc $? ($(tail -n 1 "$W/train_$t.log" | cut -c1-160))"; pack
+  for s in $SAVED; do
+    [ "$(left)" -lt 30 ] && { note "no time left for $t step $s"; break; }
+    timeout "$(tmo 20)" python3 -m experiments.evaluate --checkpoint "$wd" --step "$s" --task "$t" \
+        --episodes "$EPISODES" --batch-size "$EPISODES" --max-keyframes 10 --out "$W/eval_${t}_$s.json" \
+        > "$W/eval_${t}_$s.log" 2>&1
+    note "$t step $s: eval rc $? ($(grep -i 'success' "$W/eval_${t}_$s.log" | tail -n 1 | cut -c1-160))"; pack
+  done
+done
+note "done"
