@@ -7,7 +7,8 @@
 #   command: STEPS=15000 TASKS=meat_on_grill,open_jar,phone_on_base bash benchmarks/gpu_policy_steps.sh
 #   carry:   [".whl"]                                                   timeout_s: 600
 # Knobs: TASKS, STEPS (15000), FRACS (0.2,0.6,1.0), EPISODES (25), BUDGET (seconds for the whole command, 560),
-# POLICY_ARGS (extra overrides of every policy run, e.g. "--policy.lr 3e-3").
+# POLICY_ARGS (extra overrides of every policy run, e.g. "--policy.lr 3e-3"), ORACLE (e.g. "trans": the final checkpoint
+# is evaluated once more with those action parts from the oracle, experiments.evaluate --oracle-parts).
 set -u
 TASKS=${TASKS:-meat_on_grill,open_jar,phone_on_base}
 STEPS=${STEPS:-15000}
@@ -15,6 +16,7 @@ FRACS=${FRACS:-0.2,0.6,1.0}
 EPISODES=${EPISODES:-25}
 BUDGET=${BUDGET:-560}
 POLICY_ARGS=${POLICY_ARGS:-}
+ORACLE=${ORACLE:-}
 OUT=${OUT:-/tmp/gpu_out}
 T0=$(date +%s)
 . benchmarks/gpu_env.sh  # time helpers, timeline, environment (the wheels carried in .whl)
@@ -39,5 +41,12 @@ for t in ${TASKS//,/ }; do
         > "$W/eval_${t}_$s.log" 2>&1
     note "$t step $s: eval rc $? ($(grep -i 'success' "$W/eval_${t}_$s.log" | tail -n 1 | cut -c1-160))"; pack
   done
+  if [ -n "$ORACLE" ] && [ "$(left)" -ge 30 ]; then
+    o=eval_${t}_${STEPS}_oracle_${ORACLE//,/_}
+    timeout "$(tmo 10)" python3 -m experiments.evaluate --checkpoint "$wd" --step "$STEPS" --task "$t" \
+        --episodes "$EPISODES" --batch-size "$EPISODES" --max-keyframes 10 --oracle-parts "$ORACLE" --out "$W/$o.json" \
+        > "$W/$o.log" 2>&1
+    note "$t step $STEPS, oracle $ORACLE: eval rc $? ($(grep -i 'success' "$W/$o.log" | tail -n 1 | cut -c1-160))"; pack
+  fi
 done
 note "done"
