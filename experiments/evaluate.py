@@ -109,6 +109,11 @@ def evaluate_checkpoint(checkpoint, task, shift="none", *, episodes=10, max_keyf
             "diverged": int(sum(r.diverged)) if r.diverged is not None else 0, "wall_s": round(time.perf_counter() - t0, 2)}
 
 
+def _oracle_parts(args) -> tuple:
+    """--oracle-parts as a tuple of names ('' = none)."""
+    return tuple(x.strip() for x in args.oracle_parts.split(",") if x.strip())
+
+
 def _is_number(s) -> bool:
     try:
         float(s)
@@ -183,7 +188,7 @@ def check_args(args, ckpts) -> None:
     task_class(args.task)  # UnknownNameError listing the tasks
     from gem3d_jax.policy.agent import MIXABLE_PARTS
 
-    parts = [x for x in args.oracle_parts.split(",") if x]
+    parts = _oracle_parts(args)
     bad = [x for x in parts if x not in MIXABLE_PARTS]
     if bad:
         raise ConfigError("--oracle-parts", args.oracle_parts, f"must be a comma list of {sorted(MIXABLE_PARTS)}")
@@ -225,7 +230,7 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     kw = dict(episodes=args.episodes, max_keyframes=args.max_keyframes, batch_size=args.batch_size, seed=args.seed,
               step=args.step, agent=args.agent, D=args.D, height=args.height,
-              oracle_parts=tuple(x for x in args.oracle_parts.split(",") if x))
+              oracle_parts=_oracle_parts(args))
     labels = [s for s in (args.labels or "").split(",") if s] or [os.path.basename(os.path.normpath(c or args.agent))
                                                                   for c in ckpts]
     if len(labels) != len(ckpts):

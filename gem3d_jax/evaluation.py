@@ -126,7 +126,7 @@ def as_stored(rgb: jax.Array, depth: jax.Array) -> tuple[jax.Array, jax.Array]:
     Without this the float render differs from the stored one by < 0.5 / 255 and < 0.05 mm, and that mattered: at the
     presets' voxel sizes the table top (z = 0) lies on a voxel boundary, so sub-millimetre depth changes move table
     points between two voxel layers, and a tiny policy's gripper logits flipped sign on its own training layouts
-    (results/policy_learning.md, "train / evaluation parity").
+    (results/policy_learning.md, "Train / evaluation parity").
     """
     q_rgb = jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0) / 255.0
     q_depth = jnp.round(depth / episodes.DEPTH_SCALE) * jnp.float32(episodes.DEPTH_SCALE)

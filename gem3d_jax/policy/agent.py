@@ -1,4 +1,5 @@
-"""Agents that map batched observations to keyframe actions: the trained policy, the oracle and a random one.
+"""Agents that map batched observations to keyframe actions: the trained policy, the oracle, a random one, and the
+mixed one (a policy with some action parts from the oracle: the diagnostic of which head fails).
 
 Every agent is called as ``agent.act(obs) -> KeyframeAction`` (batched over scenes), where ``obs`` is a dict with
 rgb (B,H,W,3) in [0,1], depth (B,H,W) metres, K (B,3,3), cam2world (B,4,4), proprio (B,4) and
