@@ -201,7 +201,9 @@ def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, sh
             if bool(jnp.all(done | diverged)):
                 break
         if show:
-            frames.append(np.asarray(jnp.clip(render(s, rigs).rgb[:, 0] * 255, 0, 255).astype(jnp.uint8))[: min(show, B)])
+            last = render(s, rigs)
+            last_rgb, _ = as_stored(last.rgb[:, 0], last.depth[:, 0])
+            frames.append(np.asarray(jnp.round(last_rgb * 255).astype(jnp.uint8))[: min(show, B)])
             frames_all.append(np.stack(frames, 1))
             show = max(0, show - B)
         succ_all.append(np.asarray(done)[:n])
