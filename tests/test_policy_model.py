@@ -374,3 +374,37 @@ def test_teacher_checks_and_batch_validation(cfg, batch, tok):
         ts_mod.validate_batch(bad, cfg)
     with pytest.raises(ValueError, match="lang_ids"):
         ts_mod.validate_batch(dict(nb, lang_ids=nb["lang_ids"].astype(np.float32)), cfg)
+
+
+def test_token_convs_are_translation_equivariant_and_widen_the_heads_reach():
+    """``token_convs`` residual k3 blocks on the token grid: shifting the scene by one token shifts the logits by p
+    voxels, and a token 2 tokens away from an object sees it only through them (the 'transpose' head alone reaches
+    +-2 voxels, less than one patch of 4)."""
+    C, Cv, p, g = 8, 4, 4, 10  # the object stays >= 3 tokens from the borders (zero padding)
+    D = g * p
+    rng = np.random.default_rng(0)
+    blob = rng.normal(size=(2, 2, 2, C)).astype(np.float32)
+    blob_d0 = rng.normal(size=(2 * p, 2 * p, 2 * p, Cv)).astype(np.float32)
+
+    def scene(t):  # the object occupies tokens t..t+1 on every axis (and their voxels in d0); zero elsewhere
+        x = np.zeros((1, g, g, g, C), np.float32)
+        x[0, t:t + 2, t:t + 2, t:t + 2] = blob
+        d0 = np.zeros((1, D, D, D, Cv), np.float32)
+        v = t * p
+        d0[0, v:v + 2 * p, v:v + 2 * p, v:v + 2 * p] = blob_d0
+        return jnp.asarray(x), jnp.asarray(d0)
+
+    heads = {n: TranslationHead(C, Cv, 8, p, "transpose", token_convs=n, rngs=nnx.Rngs(3)) for n in (0, 2)}
+    for n, head in heads.items():
+        a, _ = head(*scene(3))
+        b, _ = head(*scene(4))
+        np.testing.assert_allclose(np.asarray(b)[0, p:, p:, p:], np.asarray(a)[0, :-p, :-p, :-p], atol=1e-5,
+                                   err_msg=f"token_convs={n}")
+    # the voxels of token (6, 6, 6): two tokens past the object's far corner (tokens 3..4 in scene(3))
+    far = (0, slice(6 * p, 7 * p), slice(6 * p, 7 * p), slice(6 * p, 7 * p))
+    empty = (jnp.zeros((1, g, g, g, C)), jnp.zeros((1, D, D, D, Cv)))
+    for n, head in heads.items():
+        diff = np.abs(np.asarray(head(*scene(3))[0])[far] - np.asarray(head(*empty)[0])[far]).max()
+        assert (diff > 1e-4) if n == 2 else (diff == 0.0), (n, diff)
+    with pytest.raises(ValueError, match="token_convs must be an int >= 0, got -1"):
+        TranslationHead(C, Cv, 8, p, "transpose", token_convs=-1, rngs=nnx.Rngs(0))

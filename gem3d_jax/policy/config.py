@@ -84,6 +84,9 @@ class PolicyConfig:
     head_hidden: int = 256           # PerAct dense0 width 256
     upsample: str = "peract"         # 'peract' (conv k p, trilinear x p, conv k p) | 'transpose' (one ConvTranspose) |
                                      # 'conv_transpose' (conv k 3 on the token grid, then the ConvTranspose)
+    token_convs: int = 0             # residual Conv3D k3 blocks on x_{t+1}'s token grid before the translation
+                                     # upsampling (ours; PerAct: 0): a translation-equivariant route from an object's
+                                     # tokens to its neighbours' (heads.py)
     rot_res_deg: int = 5             # PerAct/paper: 5 degrees -> 72 bins per axis
     spatial_softmax_temp: float = 0.01  # PerAct SpatialSoftmax3D temperature
     head_norm: str = "none"          # the action MLP's input features: 'none' (PerAct) | 'layer' | 'running' (heads.py)
@@ -148,7 +151,8 @@ class PolicyConfig:
         lang_encoder=one_of("learned", "precomputed"), num_latents=count(), latent_dim=count(), depth=count(0),
         latent_heads=count(), latent_dim_head=count(), cross_heads=count(), cross_dim_head=count(), ffn_mult=count(),
         input_dropout=FRACTION, attn_dropout=FRACTION, action_head=one_of("discrete", "l2"), final_dim=count(),
-        head_hidden=count(), upsample=one_of("peract", "transpose", "conv_transpose"), rot_res_deg=ROT_RES,
+        head_hidden=count(), upsample=one_of("peract", "transpose", "conv_transpose"), token_convs=count(0, 16),
+        rot_res_deg=ROT_RES,
         spatial_softmax_temp=number(0.0, lo_open=True), head_norm=one_of(*FEATURE_NORMS), token_norm=FLAG,
         pos_init_std=number(0.0), pos_encoding=one_of("learned", "fourier"), decoder_residual=FLAG, local_head=FLAG,
         trans_weight=WEIGHT, rot_weight=WEIGHT, grip_weight=WEIGHT, coll_weight=WEIGHT,

@@ -6,6 +6,11 @@ logit per voxel, (D, D, D). Upsampling modes:
   ``'peract'``: Conv3D k=p (C -> final_dim) + lrelu -> trilinear x p -> Conv3D k=p (final_dim -> final_dim) + lrelu
                (PerAct's ``Conv3DUpsampleBlock``; at D=100 the second conv alone is ~1 TFLOP forward);
   ``'transpose'``: one transposed Conv3D k=p, stride p (C -> final_dim) + lrelu (ours; ~60x cheaper at D=100).
+Before upsampling, ``token_convs`` residual blocks h <- h + lrelu(Conv3D k3 (C -> C)(h)) may run on the token grid
+(ours; PerAct has none). Why: in the Perceiver every output token is its own query against the latents, so a token of
+empty space above an object learns "the object is below me" only as a lookup from its absolute position; on new
+layouts that lookup fails (the policy's held-out translation, results/policy_learning.md). A convolution reads the
+neighbouring tokens directly and the same way everywhere (translation-equivariant), at G^3 cost.
 Convolutions use zero 'SAME' padding (PerAct: replicate padding; we chose zeros, the voxel grid's empty space is 0).
 
 Rotation / gripper / collision (``ActionMLP``): features = [spatial softmax (3 C) + global max-pool (C)] of d0, of
@@ -64,10 +69,14 @@ class TranslationHead(nnx.Module):
     """(x grid (B, G, G, G, C), d0 (B, D, D, D, C_v)) -> (logits (B, D, D, D) float32, u (B, D, D, D, C_v))."""
 
     def __init__(self, token_dim: int, voxel_dim: int, final_dim: int, patch: int, upsample: str = "peract", *,
-                 dtype=jnp.float32, rngs: nnx.Rngs):
+                 token_convs: int = 0, dtype=jnp.float32, rngs: nnx.Rngs):
         if upsample not in ("peract", "transpose", "conv_transpose"):
             raise ValueError(f"upsample must be 'peract', 'transpose' or 'conv_transpose', got {upsample!r}")
+        if not isinstance(token_convs, int) or token_convs < 0:
+            raise ValueError(f"token_convs must be an int >= 0, got {token_convs!r}")
         self.patch, self.upsample = int(patch), upsample
+        self.token_convs = nnx.List([Conv3D(token_dim, token_dim, 3, dtype=dtype, kernel_init=fan_in_uniform,
+                                            rngs=rngs) for _ in range(token_convs)])
         k = (patch,) * 3
         if upsample == "peract":
             self.up_a = nnx.Conv(token_dim, final_dim, k, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
@@ -87,6 +96,8 @@ class TranslationHead(nnx.Module):
     def __call__(self, x_grid: jax.Array, d0: jax.Array) -> tuple[jax.Array, jax.Array]:
         b, g = x_grid.shape[0], x_grid.shape[1]
         D = g * self.patch
+        for conv in self.token_convs:
+            x_grid = x_grid + lrelu(conv(x_grid))
         if self.upsample == "peract":
             h = lrelu(self.up_a(x_grid))
             h = jax.image.resize(h, (b, D, D, D, h.shape[-1]), method="trilinear")
