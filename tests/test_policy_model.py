@@ -408,3 +408,46 @@ def test_token_convs_are_translation_equivariant_and_widen_the_heads_reach():
         assert (diff > 1e-4) if n == 2 else (diff == 0.0), (n, diff)
     with pytest.raises(ValueError, match="token_convs must be an int >= 0, got -1"):
         TranslationHead(C, Cv, 8, p, "transpose", token_convs=-1, rngs=nnx.Rngs(0))
+
+
+def test_lang_film_lets_the_head_pick_the_object_the_instruction_names():
+    """Two objects, the instruction names one, the token grid says nothing: without FiLM the head's logits cannot
+    depend on the instruction (so it is right for at most one of the two); with FiLM it learns to pick either."""
+    import optax
+
+    C, Cv, p, g = 8, 4, 2, 4
+    D = g * p
+    rng = np.random.default_rng(1)
+    d0 = np.zeros((2, D, D, D, Cv), np.float32)
+    obj_a, obj_b = (1, 2, 1), (6, 5, 2)
+    for i in range(2):  # the same scene twice; only the instruction differs
+        d0[i][obj_a] = [1.0, 0.0, 0.5, 0.0]
+        d0[i][obj_b] = [0.0, 1.0, 0.5, 0.0]
+    d0 = jnp.asarray(d0)
+    x_grid = jnp.zeros((2, g, g, g, C))
+    lang = jnp.asarray(rng.normal(size=(2, C)).astype(np.float32))
+    target = jnp.asarray([np.ravel_multi_index(obj_a, (D,) * 3), np.ravel_multi_index(obj_b, (D,) * 3)])
+
+    plain = TranslationHead(C, Cv, 8, p, "transpose", rngs=nnx.Rngs(0))
+    logits, _ = plain(x_grid, d0)
+    np.testing.assert_array_equal(np.asarray(logits[0]), np.asarray(logits[1]))  # blind to the instruction
+
+    head = TranslationHead(C, Cv, 8, p, "transpose", lang_dim=C, rngs=nnx.Rngs(0))
+    np.testing.assert_allclose(np.asarray(head(x_grid, d0, lang)[0]), np.asarray(logits), atol=1e-6)  # FiLM = 1 at init
+    opt = nnx.Optimizer(head, optax.adam(3e-2), wrt=nnx.Param)
+
+    @nnx.jit
+    def step(head, opt):
+        def loss(h):
+            lg = h(x_grid, d0, lang)[0].reshape(2, -1)
+            return optax.softmax_cross_entropy_with_integer_labels(lg, target).mean()
+        l, grads = nnx.value_and_grad(loss)(head)
+        opt.update(head, grads)
+        return l
+
+    for _ in range(150):
+        step(head, opt)
+    pred = np.asarray(jnp.argmax(head(x_grid, d0, lang)[0].reshape(2, -1), -1))
+    np.testing.assert_array_equal(pred, np.asarray(target))
+    with pytest.raises(ValueError, match="needs lang"):
+        head(x_grid, d0)

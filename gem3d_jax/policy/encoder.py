@@ -122,7 +122,9 @@ class ObservationEncoder(nnx.Module):
 
     Call: rgb (B,H,W,3), points (B,H,W,3), valid (B,H,W), proprio (B,4), lang_ids (B,L) int32, lang_mask (B,L)
       -> dict(d0 (B,D,D,D,C_v), x_t (B,T,C) the token grid before language/positions (GEM3D's x_t),
-              seq (B,L+T,C) with positions added, seq_mask (B,L+T) bool), T = G^3, C = 2 C_v.
+              seq (B,L+T,C) with positions added, seq_mask (B,L+T) bool, lang (B,C) the mean of the valid language
+              tokens before positions (the translation head's FiLM input, ``PolicyConfig.lang_film``)), T = G^3,
+              C = 2 C_v.
     """
 
     def __init__(self, volume_encoder: nnx.Module, language: nnx.Module, *, grid: int, voxel_dim: int,
@@ -154,4 +156,6 @@ class ObservationEncoder(nnx.Module):
             pos = pos + jnp.concatenate([jnp.zeros((self.lang_len, f.shape[-1]), f.dtype), f], axis=0)
         seq = jnp.concatenate([lang.astype(x_t.dtype), x_t], axis=1) + pos.astype(x_t.dtype)
         seq_mask = jnp.concatenate([lmask.astype(bool), jnp.ones(g.shape[:2], bool)], axis=1)
-        return dict(d0=d0, x_t=x_t, seq=seq, seq_mask=seq_mask)
+        w = lmask.astype(jnp.float32)[..., None]
+        pooled = jnp.sum(lang.astype(jnp.float32) * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
+        return dict(d0=d0, x_t=x_t, seq=seq, seq_mask=seq_mask, lang=pooled)

@@ -11,6 +11,12 @@ Before upsampling, ``token_convs`` residual blocks h <- h + lrelu(Conv3D k3 (C -
 empty space above an object learns "the object is below me" only as a lookup from its absolute position; on new
 layouts that lookup fails (the policy's held-out translation, results/policy_learning.md). A convolution reads the
 neighbouring tokens directly and the same way everywhere (translation-equivariant), at G^3 cost.
+With ``lang_dim`` > 0 (``PolicyConfig.lang_film``; ours, PerAct has none) the full-resolution input [d0, h] is
+FiLM-modulated by the pooled instruction, x <- x (1 + gamma(l)) + beta(l), with gamma and beta a linear map of l
+initialised to zero (the head starts as without it). Why: where a scene holds two candidate objects (meat_on_grill's
+chicken and steak), the held-out translation misses were nearer the other object in 83% of grasp keyframes
+(results/policy_learning.md): the per-voxel path (d0 sees colour, k3 convs) had no way to read which object the
+instruction names, so the choice was left to the coarse tokens, which fit it only per training layout.
 Convolutions use zero 'SAME' padding (PerAct: replicate padding; we chose zeros, the voxel grid's empty space is 0).
 
 Rotation / gripper / collision (``ActionMLP``): features = [spatial softmax (3 C) + global max-pool (C)] of d0, of
@@ -69,7 +75,7 @@ class TranslationHead(nnx.Module):
     """(x grid (B, G, G, G, C), d0 (B, D, D, D, C_v)) -> (logits (B, D, D, D) float32, u (B, D, D, D, C_v))."""
 
     def __init__(self, token_dim: int, voxel_dim: int, final_dim: int, patch: int, upsample: str = "peract", *,
-                 token_convs: int = 0, dtype=jnp.float32, rngs: nnx.Rngs):
+                 token_convs: int = 0, lang_dim: int = 0, dtype=jnp.float32, rngs: nnx.Rngs):
         if upsample not in ("peract", "transpose", "conv_transpose"):
             raise ValueError(f"upsample must be 'peract', 'transpose' or 'conv_transpose', got {upsample!r}")
         if not isinstance(token_convs, int) or token_convs < 0:
@@ -92,8 +98,14 @@ class TranslationHead(nnx.Module):
         # full-resolution convs: layers.Conv3D (lax conv on GPU, shifted matmuls on CPU: the same function)
         self.final = Conv3D(voxel_dim + final_dim, voxel_dim, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         self.trans = Conv3D(voxel_dim, 1, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        z = nnx.initializers.zeros_init()
+        self.film = (nnx.Linear(lang_dim, 2 * (voxel_dim + final_dim), kernel_init=z, bias_init=z, rngs=rngs)
+                     if lang_dim else None)
 
-    def __call__(self, x_grid: jax.Array, d0: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def __call__(self, x_grid: jax.Array, d0: jax.Array, lang: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+        """lang (B, lang_dim): the pooled instruction (required iff the head was built with ``lang_dim``)."""
+        if (lang is None) != (self.film is None):
+            raise ValueError("the translation head's FiLM needs lang (B, lang_dim) iff it was built with lang_dim > 0")
         b, g = x_grid.shape[0], x_grid.shape[1]
         D = g * self.patch
         for conv in self.token_convs:
@@ -105,7 +117,11 @@ class TranslationHead(nnx.Module):
         else:
             h = x_grid if self.up_c is None else lrelu(self.up_c(x_grid))
             h = lrelu(self.up_t(h))
-        u = lrelu(self.final(jnp.concatenate([d0.astype(h.dtype), h], axis=-1)))
+        x = jnp.concatenate([d0.astype(h.dtype), h], axis=-1)
+        if self.film is not None:
+            gamma, beta = jnp.split(self.film(lang.astype(jnp.float32)).astype(x.dtype), 2, axis=-1)
+            x = x * (1.0 + gamma[:, None, None, None, :]) + beta[:, None, None, None, :]
+        u = lrelu(self.final(x))
         logits = self.trans(u)[..., 0].astype(jnp.float32)
         return logits, u
 

@@ -94,7 +94,7 @@ class PolicyModel(nnx.Module):
                                      dtype=dt, rngs=rngs)
         if cfg.action_head == "discrete":
             self.trans_head = TranslationHead(C, Cv, cfg.final_dim, cfg.patch, cfg.upsample, token_convs=cfg.token_convs,
-                                              dtype=dt, rngs=rngs)
+                                              lang_dim=C if cfg.lang_film else 0, dtype=dt, rngs=rngs)
             feat = 4 * Cv + 4 * C + 4 * Cv + (2 * C + Cv if cfg.local_head else 0)
             self.mlp = ActionMLP(feat, cfg.head_hidden, cfg.final_dim, 3 * cfg.rot_bins + 4,
                                  norm=cfg.head_norm, dtype=dt, rngs=rngs)
@@ -124,7 +124,7 @@ class PolicyModel(nnx.Module):
         trans = rot = grip = coll = l2 = None
         T = cfg.spatial_softmax_temp
         if cfg.action_head == "discrete":
-            trans, u = self.trans_head(x_grid, d0)
+            trans, u = self.trans_head(x_grid, d0, enc["lang"] if cfg.lang_film else None)
             feats = pooled_features([d0, x_grid, u], T)
             if cfg.local_head:
                 feats = jnp.concatenate([feats, self._local_features(trans, trans_idx, enc["x_t"], x_next, u)], -1)
