@@ -289,5 +289,18 @@ def test_fast_convs_equal_flax_convs():
         gb = jax.grad(lambda xx, ww: jnp.sum(jnp.sin(conv3d_same(xx, ww, "lax"))), (0, 1))(x, w)
         for u, v in zip(ga, gb):
             np.testing.assert_allclose(np.asarray(u), np.asarray(v), atol=1e-3, rtol=1e-4)
+    # dilated 3^3 kernels: the same on both paths, and a tap reaches exactly `dilation` voxels away
+    w = jax.random.normal(jax.random.key(9), (3, 3, 3, 3, 4))
+    for d in (2, 3):
+        a, b = conv3d_same(x, w, "shift", d), conv3d_same(x, w, "lax", d)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)
+        ga = jax.grad(lambda ww: jnp.sum(jnp.sin(conv3d_same(x, ww, "shift", d))))(w)
+        gb = jax.grad(lambda ww: jnp.sum(jnp.sin(conv3d_same(x, ww, "lax", d))))(w)
+        np.testing.assert_allclose(np.asarray(ga), np.asarray(gb), atol=1e-3, rtol=1e-4)
+        e = jnp.zeros((1, 8, 8, 8, 3)).at[0, 4, 4, 4].set(1.0)
+        hit = np.abs(np.asarray(conv3d_same(e, w, "shift", d))[0]).sum(-1) > 0
+        assert hit[4 - d, 4, 4] and hit[4 + d, 4, 4] and not hit[4 - 1, 4, 4] and hit.sum() == 27
     with pytest.raises(ValueError, match="'nope'"):
         conv3d_same(x, w, "nope")
+    with pytest.raises(ValueError, match="dilation must be an int >= 1, got 0"):
+        conv3d_same(x, w, "shift", 0)

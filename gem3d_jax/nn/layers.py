@@ -232,31 +232,36 @@ class PatchConvTranspose3D(_PatchKernel):
         return depth_to_space3d(y, p) + self.bias[...].astype(self.dtype)
 
 
-def conv3d_same(x: jax.Array, w: jax.Array, impl: str = "auto") -> jax.Array:
+def conv3d_same(x: jax.Array, w: jax.Array, impl: str = "auto", dilation: int = 1) -> jax.Array:
     """Stride-1 'SAME' 3D convolution, x (B, X, Y, Z, C_in), w (k, k, k, C_in, C_out) (nnx.Conv's layout).
 
     impl: 'lax' (``lax.conv_general_dilated``: cuDNN on GPU), 'shift' (a sum of k^3 shifted matmuls: the same
     function, 1.5-3x faster than XLA:CPU's conv for the few-channel volumes of our small presets, measured), or
-    'auto' = 'shift' on CPU and 'lax' elsewhere.
+    'auto' = 'shift' on CPU and 'lax' elsewhere. dilation: the kernel's taps lie ``dilation`` voxels apart (the
+    receptive field of a k = 3 kernel is then 2 dilation + 1 voxels per axis; 'SAME' keeps the shape).
     """
+    if not isinstance(dilation, int) or dilation < 1:
+        raise ValueError(f"dilation must be an int >= 1, got {dilation!r}")
     if impl == "auto":
         impl = "shift" if jax.default_backend() == "cpu" else "lax"
     if impl == "lax":
         return jax.lax.conv_general_dilated(
-            x, w.astype(x.dtype), (1, 1, 1), "SAME", dimension_numbers=("NDHWC", "DHWIO", "NDHWC")
+            x, w.astype(x.dtype), (1, 1, 1), "SAME", rhs_dilation=(dilation,) * 3,
+            dimension_numbers=("NDHWC", "DHWIO", "NDHWC"),
         )
     if impl != "shift":
         raise ValueError(f"conv3d impl must be 'auto', 'lax' or 'shift', got {impl!r}")
     k = w.shape[0]
-    lo, hi = (k - 1) // 2, k // 2  # XLA's SAME padding
+    lo, hi = dilation * ((k - 1) // 2), dilation * (k // 2)  # XLA's SAME padding of the dilated kernel
     X, Y, Z = x.shape[1:4]
     xp = jnp.pad(x, ((0, 0), (lo, hi), (lo, hi), (lo, hi), (0, 0)))
+    d = dilation
     w = w.astype(x.dtype)
     out = None
     for i in range(k):
         for j in range(k):
             for l in range(k):
-                term = xp[:, i : i + X, j : j + Y, l : l + Z] @ w[i, j, l]
+                term = xp[:, d * i : d * i + X, d * j : d * j + Y, d * l : d * l + Z] @ w[i, j, l]
                 out = term if out is None else out + term
     return out
 
@@ -266,12 +271,12 @@ class Conv3D(nnx.Module):
     (kernel (k,k,k,C_in,C_out), optional bias)."""
 
     def __init__(self, in_features: int, out_features: int, kernel: int = 3, *, use_bias: bool = True,
-                 dtype=jnp.float32, kernel_init=None, impl: str = "auto", rngs: nnx.Rngs):
+                 dtype=jnp.float32, kernel_init=None, impl: str = "auto", dilation: int = 1, rngs: nnx.Rngs):
         init = kernel_init or nnx.initializers.lecun_normal()
-        self.impl, self.dtype = impl, dtype
+        self.impl, self.dtype, self.dilation = impl, dtype, int(dilation)
         self.kernel = nnx.Param(init(rngs.params(), (kernel,) * 3 + (in_features, out_features)))
         self.bias = nnx.Param(jnp.zeros((out_features,))) if use_bias else None
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        y = conv3d_same(x.astype(self.dtype), self.kernel[...], self.impl)
+        y = conv3d_same(x.astype(self.dtype), self.kernel[...], self.impl, self.dilation)
         return y if self.bias is None else y + self.bias[...].astype(y.dtype)

@@ -89,6 +89,8 @@ class PolicyConfig:
                                      # tokens to its neighbours' (heads.py)
     lang_film: bool = False          # FiLM of the translation head's full-resolution input by the pooled instruction
                                      # (ours; PerAct: off): lets a per-voxel feature pick the named object (heads.py)
+    trans_context: int = 0           # residual dilated (1, 2, 4, ..) Conv3D k3 blocks on the head's full-resolution
+                                     # volume u before its logits (ours; PerAct: 0; heads.py)
     rot_res_deg: int = 5             # PerAct/paper: 5 degrees -> 72 bins per axis
     spatial_softmax_temp: float = 0.01  # PerAct SpatialSoftmax3D temperature
     head_norm: str = "none"          # the action MLP's input features: 'none' (PerAct) | 'layer' | 'running' (heads.py)
@@ -154,7 +156,7 @@ class PolicyConfig:
         latent_heads=count(), latent_dim_head=count(), cross_heads=count(), cross_dim_head=count(), ffn_mult=count(),
         input_dropout=FRACTION, attn_dropout=FRACTION, action_head=one_of("discrete", "l2"), final_dim=count(),
         head_hidden=count(), upsample=one_of("peract", "transpose", "conv_transpose"), token_convs=count(0, 16),
-        lang_film=FLAG, rot_res_deg=ROT_RES,
+        lang_film=FLAG, trans_context=count(0, 6), rot_res_deg=ROT_RES,
         spatial_softmax_temp=number(0.0, lo_open=True), head_norm=one_of(*FEATURE_NORMS), token_norm=FLAG,
         pos_init_std=number(0.0), pos_encoding=one_of("learned", "fourier"), decoder_residual=FLAG, local_head=FLAG,
         trans_weight=WEIGHT, rot_weight=WEIGHT, grip_weight=WEIGHT, coll_weight=WEIGHT,

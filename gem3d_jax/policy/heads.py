@@ -17,6 +17,10 @@ initialised to zero (the head starts as without it). Why: where a scene holds tw
 chicken and steak), the held-out translation misses were nearer the other object in 83% of grasp keyframes
 (results/policy_learning.md): the per-voxel path (d0 sees colour, k3 convs) had no way to read which object the
 instruction names, so the choice was left to the coarse tokens, which fit it only per training layout.
+With ``context`` > 0 (``PolicyConfig.trans_context``; ours) the final volume u passes through that many residual
+blocks u <- u + lrelu(Conv3D k3, dilation 2^i (C_v -> C_v)(u)) before the logit conv: a full-resolution,
+translation-equivariant path with a reach of +-(2^(n+1) - 1) voxels (n = 3: +-15), so that "above the named object"
+or "on the grill" can be found from the voxels around a target wherever the layout puts them.
 Convolutions use zero 'SAME' padding (PerAct: replicate padding; we chose zeros, the voxel grid's empty space is 0).
 
 Rotation / gripper / collision (``ActionMLP``): features = [spatial softmax (3 C) + global max-pool (C)] of d0, of
@@ -75,7 +79,7 @@ class TranslationHead(nnx.Module):
     """(x grid (B, G, G, G, C), d0 (B, D, D, D, C_v)) -> (logits (B, D, D, D) float32, u (B, D, D, D, C_v))."""
 
     def __init__(self, token_dim: int, voxel_dim: int, final_dim: int, patch: int, upsample: str = "peract", *,
-                 token_convs: int = 0, lang_dim: int = 0, dtype=jnp.float32, rngs: nnx.Rngs):
+                 token_convs: int = 0, lang_dim: int = 0, context: int = 0, dtype=jnp.float32, rngs: nnx.Rngs):
         if upsample not in ("peract", "transpose", "conv_transpose"):
             raise ValueError(f"upsample must be 'peract', 'transpose' or 'conv_transpose', got {upsample!r}")
         if not isinstance(token_convs, int) or token_convs < 0:
@@ -97,6 +101,8 @@ class TranslationHead(nnx.Module):
                                              rngs=rngs)
         # full-resolution convs: layers.Conv3D (lax conv on GPU, shifted matmuls on CPU: the same function)
         self.final = Conv3D(voxel_dim + final_dim, voxel_dim, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        self.context = nnx.List([Conv3D(voxel_dim, voxel_dim, 3, dtype=dtype, kernel_init=fan_in_uniform,
+                                        dilation=2 ** i, rngs=rngs) for i in range(context)])
         self.trans = Conv3D(voxel_dim, 1, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         z = nnx.initializers.zeros_init()
         self.film = (nnx.Linear(lang_dim, 2 * (voxel_dim + final_dim), kernel_init=z, bias_init=z, rngs=rngs)
@@ -122,6 +128,8 @@ class TranslationHead(nnx.Module):
             gamma, beta = jnp.split(self.film(lang.astype(jnp.float32)).astype(x.dtype), 2, axis=-1)
             x = x * (1.0 + gamma[:, None, None, None, :]) + beta[:, None, None, None, :]
         u = lrelu(self.final(x))
+        for conv in self.context:
+            u = u + lrelu(conv(u))
         logits = self.trans(u)[..., 0].astype(jnp.float32)
         return logits, u
 
