@@ -376,7 +376,7 @@ def test_teacher_checks_and_batch_validation(cfg, batch, tok):
         ts_mod.validate_batch(dict(nb, lang_ids=nb["lang_ids"].astype(np.float32)), cfg)
 
 
-def test_token_convs_are_translation_equivariant_and_widen_the_heads_reach():
+def test_token_convs_and_trans_context_are_equivariant_and_widen_the_heads_reach():
     """``token_convs`` residual k3 blocks on the token grid: shifting the scene by one token shifts the logits by p
     voxels, and a token 2 tokens away from an object sees it only through them (the 'transpose' head alone reaches
     +-2 voxels, less than one patch of 4)."""
@@ -406,6 +406,12 @@ def test_token_convs_are_translation_equivariant_and_widen_the_heads_reach():
     for n, head in heads.items():
         diff = np.abs(np.asarray(head(*scene(3))[0])[far] - np.asarray(head(*empty)[0])[far]).max()
         assert (diff > 1e-4) if n == 2 else (diff == 0.0), (n, diff)
+    # trans_context: dilated (1, 2, 4) residual convs on u reach +-2 + 7 voxels past the object's voxels (12..19)
+    for n, reach in ((0, False), (3, True)):
+        head = TranslationHead(C, Cv, 8, p, "transpose", context=n, rngs=nnx.Rngs(4))
+        at = (0, 27, 27, 27)  # 8 voxels past the object's far corner
+        diff = abs(float(head(*scene(3))[0][at]) - float(head(*empty)[0][at]))
+        assert (diff > 0.0) == reach, (n, diff)
     with pytest.raises(ValueError, match="token_convs must be an int >= 0, got -1"):
         TranslationHead(C, Cv, 8, p, "transpose", token_convs=-1, rngs=nnx.Rngs(0))
 
