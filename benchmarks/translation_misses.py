@@ -37,7 +37,8 @@ def main(argv: list[str]) -> None:
     table = data_lib.load_transitions(data, agent.tokenizer)
     dev = table.device_arrays()
     m = envs.load("meat_on_grill").mj_model
-    adr = [int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]) for j in ("chicken_free", "steak_free")]
+    adr = [int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)])
+           for j in ("chicken_free", "steak_free")]
     chain = np.flatnonzero([bool(i["chain"]) for i in table.info])
     ids = jnp.asarray(chain)
     b = data_lib.make_batch(dev, ids, with_next=False)

@@ -85,8 +85,7 @@ class PolicyConfig:
     upsample: str = "peract"         # 'peract' (conv k p, trilinear x p, conv k p) | 'transpose' (one ConvTranspose) |
                                      # 'conv_transpose' (conv k 3 on the token grid, then the ConvTranspose)
     token_convs: int = 0             # residual Conv3D k3 blocks on x_{t+1}'s token grid before the translation
-                                     # upsampling (ours; PerAct: 0): a translation-equivariant route from an object's
-                                     # tokens to its neighbours' (heads.py)
+                                     # upsampling (ours; PerAct: 0; heads.py)
     lang_film: bool = False          # FiLM of the translation head's full-resolution input by the pooled instruction
                                      # (ours; PerAct: off): lets a per-voxel feature pick the named object (heads.py)
     trans_context: int = 0           # residual dilated (1, 2, 4, ..) Conv3D k3 blocks on the head's full-resolution

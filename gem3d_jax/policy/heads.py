@@ -6,21 +6,20 @@ logit per voxel, (D, D, D). Upsampling modes:
   ``'peract'``: Conv3D k=p (C -> final_dim) + lrelu -> trilinear x p -> Conv3D k=p (final_dim -> final_dim) + lrelu
                (PerAct's ``Conv3DUpsampleBlock``; at D=100 the second conv alone is ~1 TFLOP forward);
   ``'transpose'``: one transposed Conv3D k=p, stride p (C -> final_dim) + lrelu (ours; ~60x cheaper at D=100).
-Before upsampling, ``token_convs`` residual blocks h <- h + lrelu(Conv3D k3 (C -> C)(h)) may run on the token grid
-(ours; PerAct has none). Why: in the Perceiver every output token is its own query against the latents, so a token of
-empty space above an object learns "the object is below me" only as a lookup from its absolute position; on new
-layouts that lookup fails (the policy's held-out translation, results/policy_learning.md). A convolution reads the
-neighbouring tokens directly and the same way everywhere (translation-equivariant), at G^3 cost.
-With ``lang_dim`` > 0 (``PolicyConfig.lang_film``; ours, PerAct has none) the full-resolution input [d0, h] is
-FiLM-modulated by the pooled instruction, x <- x (1 + gamma(l)) + beta(l), with gamma and beta a linear map of l
-initialised to zero (the head starts as without it). Why: where a scene holds two candidate objects (meat_on_grill's
-chicken and steak), the held-out translation misses were nearer the other object in 83% of grasp keyframes
-(results/policy_learning.md): the per-voxel path (d0 sees colour, k3 convs) had no way to read which object the
-instruction names, so the choice was left to the coarse tokens, which fit it only per training layout.
-With ``context`` > 0 (``PolicyConfig.trans_context``; ours) the final volume u passes through that many residual
-blocks u <- u + lrelu(Conv3D k3, dilation 2^i (C_v -> C_v)(u)) before the logit conv: a full-resolution,
-translation-equivariant path with a reach of +-(2^(n+1) - 1) voxels (n = 3: +-15), so that "above the named object"
-or "on the grill" can be found from the voxels around a target wherever the layout puts them.
+Three options of ours (PerAct has none; each off by default), tried against the held-out translation misses
+(results/policy_learning.md: on new layouts the policy goes to the object the instruction names at chance):
+  ``token_convs`` residual blocks h <- h + lrelu(Conv3D k3 (C -> C)(h)) on the token grid before upsampling: in the
+    Perceiver each output token is its own query against the latents, so "the object is next to me" is a lookup
+    from the token's absolute position; a convolution reads the neighbouring tokens the same way everywhere.
+    Measured (tiny20, 3 blocks): it fit worse and generalised no better.
+  ``lang_dim`` > 0 (``PolicyConfig.lang_film``): the full-resolution input [d0, h] is FiLM-modulated by the pooled
+    instruction, x <- x (1 + gamma(l)) + beta(l), gamma and beta a linear map of l initialised to zero (the head
+    starts as without it), so that a per-voxel feature (d0 sees colour) can pick the named object. Measured: the
+    held-out rotation rose from 55% to 90% (the pooled features of u follow the named object), the translation not.
+  ``context`` > 0 (``PolicyConfig.trans_context``): the final volume u passes through that many residual blocks
+    u <- u + lrelu(Conv3D k3, dilation 2^i (C_v -> C_v)(u)) before the logit conv, a full-resolution equivariant
+    path reaching 2^n - 1 voxels further (n = 3: +-7, +-9 with the final and logit convs), for targets defined by
+    their surroundings ("above the named object", "on the grill"). Measured with FiLM at 64x64: held-out translation 53% -> 62%, closed loop unchanged.
 Convolutions use zero 'SAME' padding (PerAct: replicate padding; we chose zeros, the voxel grid's empty space is 0).
 
 Rotation / gripper / collision (``ActionMLP``): features = [spatial softmax (3 C) + global max-pool (C)] of d0, of
@@ -82,8 +81,9 @@ class TranslationHead(nnx.Module):
                  token_convs: int = 0, lang_dim: int = 0, context: int = 0, dtype=jnp.float32, rngs: nnx.Rngs):
         if upsample not in ("peract", "transpose", "conv_transpose"):
             raise ValueError(f"upsample must be 'peract', 'transpose' or 'conv_transpose', got {upsample!r}")
-        if not isinstance(token_convs, int) or token_convs < 0:
-            raise ValueError(f"token_convs must be an int >= 0, got {token_convs!r}")
+        for name, v in (("token_convs", token_convs), ("lang_dim", lang_dim), ("context", context)):
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name} must be an int >= 0, got {v!r}")
         self.patch, self.upsample = int(patch), upsample
         self.token_convs = nnx.List([Conv3D(token_dim, token_dim, 3, dtype=dtype, kernel_init=fan_in_uniform,
                                             rngs=rngs) for _ in range(token_convs)])

@@ -93,9 +93,9 @@ class PolicyModel(nnx.Module):
                                      cfg.input_dropout, cfg.attn_dropout, decoder_residual=cfg.decoder_residual,
                                      dtype=dt, rngs=rngs)
         if cfg.action_head == "discrete":
-            self.trans_head = TranslationHead(C, Cv, cfg.final_dim, cfg.patch, cfg.upsample, token_convs=cfg.token_convs,
-                                              lang_dim=C if cfg.lang_film else 0, context=cfg.trans_context,
-                                              dtype=dt, rngs=rngs)
+            self.trans_head = TranslationHead(C, Cv, cfg.final_dim, cfg.patch, cfg.upsample,
+                                              token_convs=cfg.token_convs, lang_dim=C if cfg.lang_film else 0,
+                                              context=cfg.trans_context, dtype=dt, rngs=rngs)
             feat = 4 * Cv + 4 * C + 4 * Cv + (2 * C + Cv if cfg.local_head else 0)
             self.mlp = ActionMLP(feat, cfg.head_hidden, cfg.final_dim, 3 * cfg.rot_bins + 4,
                                  norm=cfg.head_norm, dtype=dt, rngs=rngs)
