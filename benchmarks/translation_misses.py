@@ -26,9 +26,9 @@ def main(argv: list[str]) -> None:
     import mujoco
 
     import envs
-    from envs.episodes import DEPTH_SCALE
     from gem3d_jax.policy import data as data_lib
     from gem3d_jax.policy.agent import Agent
+    from gem3d_jax.policy.fit import transition_observations
 
     agent = Agent.load(argv[0])
     if agent.run.data.tasks != ("meat_on_grill",):
@@ -42,11 +42,7 @@ def main(argv: list[str]) -> None:
     chain = np.flatnonzero([bool(i["chain"]) for i in table.info])
     ids = jnp.asarray(chain)
     b = data_lib.make_batch(dev, ids, with_next=False)
-    fi = dev["trans"]["obs"][ids]
-    obs = {"rgb": b["rgb"], "depth": dev["frames"]["depth"][fi].astype(jnp.float32) * DEPTH_SCALE,
-           "K": dev["frames"]["K"][fi], "cam2world": dev["frames"]["cam2world"][fi], "proprio": b["proprio"],
-           "lang_ids": b["lang_ids"], "lang_mask": b["lang_mask"]}
-    pred = np.asarray(agent.act(obs).pos)
+    pred = np.asarray(agent.act(transition_observations(dev, ids, b)).pos)
     true = np.asarray(b["action_pos"])
     rows, eps = collections.defaultdict(list), {}
     for j, i in enumerate(chain):

@@ -27,7 +27,7 @@ import numpy as np
 from gem3d_jax.policy import data as data_lib
 from gem3d_jax.policy import labels as lab
 
-__all__ = ["keyframe_fit", "training_fit"]
+__all__ = ["keyframe_fit", "training_fit", "transition_observations"]
 
 
 def keyframe_fit(agent, data=None, batch_size: int = 128, per_transition: bool = False) -> dict:
@@ -38,8 +38,6 @@ def keyframe_fit(agent, data=None, batch_size: int = 128, per_transition: bool =
     dict per transition (task, episode, obs_frame, target_frame, time, trans_err (voxels, max over axes), rot_err
     (bins), grip_ok).
     """
-    from envs.episodes import DEPTH_SCALE
-
     cfg = agent.cfg
     data = agent.run.data if data is None else data
     table = data_lib.load_transitions(data, agent.tokenizer)
@@ -51,10 +49,7 @@ def keyframe_fit(agent, data=None, batch_size: int = 128, per_transition: bool =
     for s in range(0, n, batch_size):
         ids = jnp.arange(s, min(n, s + batch_size))
         b = get(ids)
-        fi = dev["trans"]["obs"][ids]
-        obs = {"rgb": b["rgb"], "depth": dev["frames"]["depth"][fi].astype(jnp.float32) * DEPTH_SCALE,
-               "K": dev["frames"]["K"][fi], "cam2world": dev["frames"]["cam2world"][fi], "proprio": b["proprio"],
-               "lang_ids": b["lang_ids"], "lang_mask": b["lang_mask"]}
+        obs = transition_observations(dev, ids, b)
         true = lab.encode_action(b["action_pos"], b["action_quat"], b["action_grip"], b["action_coll"], bounds, cfg.D,
                                  cfg.rot_res_deg)
         if cfg.action_head == "discrete":
@@ -90,6 +85,17 @@ def keyframe_fit(agent, data=None, batch_size: int = 128, per_transition: bool =
                             target_frame=i["target_frame"], time=i["time"], trans_err=int(te), rot_err=int(re),
                             grip_ok=bool(go)) for i, te, re, go in zip(table.info, t_err, r_err, g_ok)]
     return out
+
+
+def transition_observations(dev: dict, ids: jax.Array, batch: dict) -> dict:
+    """The agent's observation dict of transitions ``ids`` of a ``TransitionTable.device_arrays()`` (rgb and the
+    language from ``batch = data.make_batch(dev, ids)``; depth decoded from its stored 0.1 mm steps)."""
+    from envs.episodes import DEPTH_SCALE
+
+    fi = dev["trans"]["obs"][ids]
+    return {"rgb": batch["rgb"], "depth": dev["frames"]["depth"][fi].astype(jnp.float32) * DEPTH_SCALE,
+            "K": dev["frames"]["K"][fi], "cam2world": dev["frames"]["cam2world"][fi], "proprio": batch["proprio"],
+            "lang_ids": batch["lang_ids"], "lang_mask": batch["lang_mask"]}
 
 
 def training_fit(agent, batch_size: int = 128) -> dict:
