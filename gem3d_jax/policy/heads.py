@@ -74,6 +74,13 @@ def pooled_features(volumes: list[jax.Array], temperature: float) -> jax.Array:
     return jnp.concatenate(feats, axis=-1)
 
 
+def _residual_convs(convs, x: jax.Array) -> jax.Array:
+    """x <- x + lrelu(conv(x)) for each conv in turn (the head's ``token_convs`` and ``context`` blocks)."""
+    for conv in convs:
+        x = x + lrelu(conv(x))
+    return x
+
+
 class TranslationHead(nnx.Module):
     """(x grid (B, G, G, G, C), d0 (B, D, D, D, C_v)) -> (logits (B, D, D, D) float32, u (B, D, D, D, C_v))."""
 
@@ -114,8 +121,7 @@ class TranslationHead(nnx.Module):
             raise ValueError("the translation head's FiLM needs lang (B, lang_dim) iff it was built with lang_dim > 0")
         b, g = x_grid.shape[0], x_grid.shape[1]
         D = g * self.patch
-        for conv in self.token_convs:
-            x_grid = x_grid + lrelu(conv(x_grid))
+        x_grid = _residual_convs(self.token_convs, x_grid)
         if self.upsample == "peract":
             h = lrelu(self.up_a(x_grid))
             h = jax.image.resize(h, (b, D, D, D, h.shape[-1]), method="trilinear")
@@ -128,8 +134,7 @@ class TranslationHead(nnx.Module):
             gamma, beta = jnp.split(self.film(lang.astype(jnp.float32)).astype(x.dtype), 2, axis=-1)
             x = x * (1.0 + gamma[:, None, None, None, :]) + beta[:, None, None, None, :]
         u = lrelu(self.final(x))
-        for conv in self.context:
-            u = u + lrelu(conv(u))
+        u = _residual_convs(self.context, u)
         logits = self.trans(u)[..., 0].astype(jnp.float32)
         return logits, u
 
