@@ -7,6 +7,7 @@ Jitted functions are built once per module (fixtures) and reused.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -457,3 +458,38 @@ def test_lang_film_lets_the_head_pick_the_object_the_instruction_names():
     np.testing.assert_array_equal(pred, np.asarray(target))
     with pytest.raises(ValueError, match="needs lang"):
         head(x_grid, d0)
+
+
+def test_local_translation_head_reads_d0_and_the_film_vector_only(cfg, batch):
+    """``trans_tokens=False``: the head's logits do not change with the token grid but do with d0; a policy built
+    so (with ``film_proprio``) runs, and its translation depends on the proprio through FiLM once FiLM is non-zero;
+    the combinations that leave the head without the instruction are refused with the field's name."""
+    C, Cv, p, g = 8, 4, 2, 4
+    D = g * p
+    rng = np.random.default_rng(2)
+    head = TranslationHead(C, Cv, 8, p, "transpose", lang_dim=C + 4, context=1, tokens=False, rngs=nnx.Rngs(0))
+    d0 = jnp.asarray(rng.normal(size=(1, D, D, D, Cv)).astype(np.float32))
+    film = jnp.asarray(rng.normal(size=(1, C + 4)).astype(np.float32))
+    a, u = head(jnp.zeros((1, g, g, g, C)), d0, film)
+    b, _ = head(jnp.asarray(rng.normal(size=(1, g, g, g, C)).astype(np.float32)), d0, film)
+    assert a.shape == (1, D, D, D) and u.shape == (1, D, D, D, Cv)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    c, _ = head(jnp.zeros((1, g, g, g, C)), d0 * 2.0, film)
+    assert np.abs(np.asarray(c) - np.asarray(a)).max() > 1e-4
+    with pytest.raises(ValueError, match="needs lang_dim > 0"):
+        TranslationHead(C, Cv, 8, p, "transpose", tokens=False, rngs=nnx.Rngs(0))
+
+    local = dataclasses.replace(cfg, lang_film=True, film_proprio=True, trans_tokens=False)
+    model = PolicyModel(local, rngs=nnx.Rngs(0))
+    assert model.trans_head.film.in_features == cfg.token_dim + cfg.proprio_dim
+    head_w = model.trans_head.film.kernel
+    head_w[...] = jnp.asarray(rng.normal(scale=0.5, size=head_w[...].shape).astype(np.float32))
+    args = obs_args(batch)
+    out = model(*args)
+    assert out.trans.shape == (args[0].shape[0],) + (cfg.D,) * 3 and np.isfinite(np.asarray(out.trans)).all()
+    args[3] = args[3].at[:, -1].add(0.5)  # another keyframe time
+    assert np.abs(np.asarray(model(*args).trans) - np.asarray(out.trans)).max() > 1e-4
+    for kw, name in ((dict(trans_tokens=False), "trans_tokens"), (dict(film_proprio=True), "film_proprio"),
+                     (dict(lang_film=True, trans_tokens=False, token_convs=1), "token_convs")):
+        with pytest.raises(ValueError, match=f"PolicyConfig.{name}"):
+            dataclasses.replace(cfg, **kw)

@@ -90,6 +90,10 @@ class PolicyConfig:
                                      # (ours; PerAct: off): lets a per-voxel feature pick the named object (heads.py)
     trans_context: int = 0           # residual dilated (1, 2, 4, ..) Conv3D k3 blocks on the head's full-resolution
                                      # volume u before its logits (ours; PerAct: 0; heads.py)
+    trans_tokens: bool = True        # the translation head reads the upsampled x_{t+1} grid (PerAct); False: d0 alone
+                                     # (a local head; ours; needs lang_film; heads.py)
+    film_proprio: bool = False       # FiLM's conditioning vector is [pooled instruction, proprio] (ours; needs
+                                     # lang_film): the local head's only cue for the keyframe's stage
     rot_res_deg: int = 5             # PerAct/paper: 5 degrees -> 72 bins per axis
     spatial_softmax_temp: float = 0.01  # PerAct SpatialSoftmax3D temperature
     head_norm: str = "none"          # the action MLP's input features: 'none' (PerAct) | 'layer' | 'running' (heads.py)
@@ -155,7 +159,7 @@ class PolicyConfig:
         latent_heads=count(), latent_dim_head=count(), cross_heads=count(), cross_dim_head=count(), ffn_mult=count(),
         input_dropout=FRACTION, attn_dropout=FRACTION, action_head=one_of("discrete", "l2"), final_dim=count(),
         head_hidden=count(), upsample=one_of("peract", "transpose", "conv_transpose"), token_convs=count(0, 16),
-        lang_film=FLAG, trans_context=count(0, 6), rot_res_deg=ROT_RES,
+        lang_film=FLAG, trans_context=count(0, 6), trans_tokens=FLAG, film_proprio=FLAG, rot_res_deg=ROT_RES,
         spatial_softmax_temp=number(0.0, lo_open=True), head_norm=one_of(*FEATURE_NORMS), token_norm=FLAG,
         pos_init_std=number(0.0), pos_encoding=one_of("learned", "fourier"), decoder_residual=FLAG, local_head=FLAG,
         trans_weight=WEIGHT, rot_weight=WEIGHT, grip_weight=WEIGHT, coll_weight=WEIGHT,
@@ -221,6 +225,13 @@ class PolicyConfig:
         if self.augment and 0 < self.aug_max_yaw_deg < self.aug_yaw_step_deg:
             raise ConfigError("PolicyConfig.aug_yaw_step_deg", self.aug_yaw_step_deg,
                               f"must be <= aug_max_yaw_deg={self.aug_max_yaw_deg} (else no yaw is ever drawn)")
+        if not self.lang_film and (self.film_proprio or not self.trans_tokens):
+            name, v = (("PolicyConfig.film_proprio", self.film_proprio) if self.film_proprio
+                       else ("PolicyConfig.trans_tokens", self.trans_tokens))
+            raise ConfigError(name, v, "needs lang_film=True (the FiLM that carries the instruction and proprio)")
+        if not self.trans_tokens and self.token_convs:
+            raise ConfigError("PolicyConfig.token_convs", self.token_convs,
+                              "must be 0 with trans_tokens=False (the head does not read the token grid)")
         if self.trans_label_sigma > self.D:
             raise ConfigError("PolicyConfig.trans_label_sigma", self.trans_label_sigma,
                               f"must be <= D={self.D} voxels (a wider target is flat)")

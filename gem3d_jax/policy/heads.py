@@ -16,10 +16,15 @@ Three options of ours (PerAct has none; each off by default), tried against the 
     instruction, x <- x (1 + gamma(l)) + beta(l), gamma and beta a linear map of l initialised to zero (the head
     starts as without it), so that a per-voxel feature (d0 sees colour) can pick the named object. Measured: the
     held-out rotation rose from 55% to 90% (the pooled features of u follow the named object), the translation not.
+    The conditioning vector may also carry the proprio (``PolicyConfig.film_proprio``): the keyframe's stage.
   ``context`` > 0 (``PolicyConfig.trans_context``): the final volume u passes through that many residual blocks
     u <- u + lrelu(Conv3D k3, dilation 2^i (C_v -> C_v)(u)) before the logit conv, a full-resolution equivariant
     path reaching 2^n - 1 voxels further (n = 3: +-7, +-9 with the final and logit convs), for targets defined by
     their surroundings ("above the named object", "on the grill"). Measured with FiLM at 64x64: held-out translation 53% -> 62%, closed loop unchanged.
+  ``tokens=False`` (``PolicyConfig.trans_tokens``): the full-resolution input is d0 alone, without the upsampled
+    token grid: a local head, a function of the voxels within its reach (and of the FiLM vector), that cannot
+    recall a training layout's answer from the Perceiver's global view of the scene. Needs FiLM (else it would
+    not know the instruction). The rotation, gripper and collision heads still read x_{t+1}.
 Convolutions use zero 'SAME' padding (PerAct: replicate padding; we chose zeros, the voxel grid's empty space is 0).
 
 Rotation / gripper / collision (``ActionMLP``): features = [spatial softmax (3 C) + global max-pool (C)] of d0, of
@@ -85,17 +90,24 @@ class TranslationHead(nnx.Module):
     """(x grid (B, G, G, G, C), d0 (B, D, D, D, C_v)) -> (logits (B, D, D, D) float32, u (B, D, D, D, C_v))."""
 
     def __init__(self, token_dim: int, voxel_dim: int, final_dim: int, patch: int, upsample: str = "peract", *,
-                 token_convs: int = 0, lang_dim: int = 0, context: int = 0, dtype=jnp.float32, rngs: nnx.Rngs):
+                 token_convs: int = 0, lang_dim: int = 0, context: int = 0, tokens: bool = True, dtype=jnp.float32,
+                 rngs: nnx.Rngs):
         if upsample not in ("peract", "transpose", "conv_transpose"):
             raise ValueError(f"upsample must be 'peract', 'transpose' or 'conv_transpose', got {upsample!r}")
         for name, v in (("token_convs", token_convs), ("lang_dim", lang_dim), ("context", context)):
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name} must be an int >= 0, got {v!r}")
-        self.patch, self.upsample = int(patch), upsample
+        if not tokens and (token_convs or not lang_dim):
+            raise ValueError(f"a head without the token grid (tokens=False) needs lang_dim > 0 (FiLM) and no "
+                             f"token_convs, got lang_dim={lang_dim!r}, token_convs={token_convs!r}")
+        self.patch, self.upsample, self.tokens = int(patch), upsample, bool(tokens)
         self.token_convs = nnx.List([Conv3D(token_dim, token_dim, 3, dtype=dtype, kernel_init=fan_in_uniform,
                                             rngs=rngs) for _ in range(token_convs)])
         k = (patch,) * 3
-        if upsample == "peract":
+        in_dim = voxel_dim + (final_dim if tokens else 0)
+        if not tokens:
+            self.up_a = self.up_b = self.up_c = self.up_t = None
+        elif upsample == "peract":
             self.up_a = nnx.Conv(token_dim, final_dim, k, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
             self.up_b = nnx.Conv(final_dim, final_dim, k, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         else:
@@ -107,18 +119,30 @@ class TranslationHead(nnx.Module):
             self.up_t = PatchConvTranspose3D(token_dim, final_dim, patch, dtype=dtype, kernel_init=fan_in_uniform,
                                              rngs=rngs)
         # full-resolution convs: layers.Conv3D (lax conv on GPU, shifted matmuls on CPU: the same function)
-        self.final = Conv3D(voxel_dim + final_dim, voxel_dim, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        self.final = Conv3D(in_dim, voxel_dim, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         self.context = nnx.List([Conv3D(voxel_dim, voxel_dim, 3, dtype=dtype, kernel_init=fan_in_uniform,
                                         dilation=2 ** i, rngs=rngs) for i in range(context)])
         self.trans = Conv3D(voxel_dim, 1, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         z = nnx.initializers.zeros_init()
-        self.film = (nnx.Linear(lang_dim, 2 * (voxel_dim + final_dim), kernel_init=z, bias_init=z, rngs=rngs)
+        self.film = (nnx.Linear(lang_dim, 2 * in_dim, kernel_init=z, bias_init=z, rngs=rngs)
                      if lang_dim else None)
 
     def __call__(self, x_grid: jax.Array, d0: jax.Array, lang: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
-        """lang (B, lang_dim): the pooled instruction (required iff the head was built with ``lang_dim``)."""
+        """lang (B, lang_dim): FiLM's conditioning vector, the pooled instruction [+ proprio] (required iff the head
+        was built with ``lang_dim``). x_grid is not read by a head built with ``tokens=False``."""
         if (lang is None) != (self.film is None):
             raise ValueError("the translation head's FiLM needs lang (B, lang_dim) iff it was built with lang_dim > 0")
+        x = self._upsampled_tokens(x_grid, d0) if self.tokens else d0
+        if self.film is not None:
+            gamma, beta = jnp.split(self.film(lang.astype(jnp.float32)).astype(x.dtype), 2, axis=-1)
+            x = x * (1.0 + gamma[:, None, None, None, :]) + beta[:, None, None, None, :]
+        u = lrelu(self.final(x))
+        u = _residual_convs(self.context, u)
+        logits = self.trans(u)[..., 0].astype(jnp.float32)
+        return logits, u
+
+    def _upsampled_tokens(self, x_grid: jax.Array, d0: jax.Array) -> jax.Array:
+        """[d0, the token grid upsampled to D^3] (B, D, D, D, C_v + final_dim)."""
         b, g = x_grid.shape[0], x_grid.shape[1]
         D = g * self.patch
         x_grid = _residual_convs(self.token_convs, x_grid)
@@ -129,14 +153,7 @@ class TranslationHead(nnx.Module):
         else:
             h = x_grid if self.up_c is None else lrelu(self.up_c(x_grid))
             h = lrelu(self.up_t(h))
-        x = jnp.concatenate([d0.astype(h.dtype), h], axis=-1)
-        if self.film is not None:
-            gamma, beta = jnp.split(self.film(lang.astype(jnp.float32)).astype(x.dtype), 2, axis=-1)
-            x = x * (1.0 + gamma[:, None, None, None, :]) + beta[:, None, None, None, :]
-        u = lrelu(self.final(x))
-        u = _residual_convs(self.context, u)
-        logits = self.trans(u)[..., 0].astype(jnp.float32)
-        return logits, u
+        return jnp.concatenate([d0.astype(h.dtype), h], axis=-1)
 
 
 class RunningStandardize(nnx.Module):

@@ -94,8 +94,9 @@ class PolicyModel(nnx.Module):
                                      dtype=dt, rngs=rngs)
         if cfg.action_head == "discrete":
             self.trans_head = TranslationHead(C, Cv, cfg.final_dim, cfg.patch, cfg.upsample,
-                                              token_convs=cfg.token_convs, lang_dim=C if cfg.lang_film else 0,
-                                              context=cfg.trans_context, dtype=dt, rngs=rngs)
+                                              token_convs=cfg.token_convs, lang_dim=self._film_dim(cfg),
+                                              context=cfg.trans_context, tokens=cfg.trans_tokens, dtype=dt,
+                                              rngs=rngs)
             feat = 4 * Cv + 4 * C + 4 * Cv + (2 * C + Cv if cfg.local_head else 0)
             self.mlp = ActionMLP(feat, cfg.head_hidden, cfg.final_dim, 3 * cfg.rot_bins + 4,
                                  norm=cfg.head_norm, dtype=dt, rngs=rngs)
@@ -125,7 +126,12 @@ class PolicyModel(nnx.Module):
         trans = rot = grip = coll = l2 = None
         T = cfg.spatial_softmax_temp
         if cfg.action_head == "discrete":
-            trans, u = self.trans_head(x_grid, d0, enc["lang"] if cfg.lang_film else None)
+            film = None
+            if cfg.lang_film:
+                film = enc["lang"]
+                if cfg.film_proprio:
+                    film = jnp.concatenate([film.astype(jnp.float32), proprio.astype(jnp.float32)], axis=-1)
+            trans, u = self.trans_head(x_grid, d0, film)
             feats = pooled_features([d0, x_grid, u], T)
             if cfg.local_head:
                 feats = jnp.concatenate([feats, self._local_features(trans, trans_idx, enc["x_t"], x_next, u)], -1)
@@ -143,6 +149,10 @@ class PolicyModel(nnx.Module):
         return PolicyOutputs(trans=trans, rot=rot, grip=grip, coll=coll, l2=l2, x_t=enc["x_t"], x_next=x_next,
                              z_t=z_t, z_next=z_next, d0=d0 if self.aux_head is not None else None)
 
+    @staticmethod
+    def _film_dim(cfg: PolicyConfig) -> int:
+        """Width of the translation head's FiLM vector: the pooled instruction (C) [+ proprio]; 0 without FiLM."""
+        return (cfg.token_dim + (cfg.proprio_dim if cfg.film_proprio else 0)) if cfg.lang_film else 0
 
     def _local_features(self, trans, trans_idx, x_t, x_next, u) -> jax.Array:
         """[x_t token, x_{t+1} token, u voxel] at the translation target -> (B, 2 C + C_v) float32. The target is
