@@ -53,28 +53,36 @@ def test_episode_rigs_are_seeded_shifts():
         assert p[2] > 0 and np.all((uv >= 0) & (uv <= 16))
 
 
-@pytest.mark.parametrize("D", [32, 48, 100])
-def test_oracle_keeps_expert_success(tiny, D):
-    """The discrete action space (voxel centres at every preset's D, 5-degree bins) can solve the task."""
+# 16 episodes: with 8, one episode is 12.5 points and a single platform-dependent physics flip (XLA:CPU codegen
+# differs between CPUs) failed the 90% bound at D=100; on 16 the oracle keeps 15/16 at D=48 and D=100 (measured)
+ORACLE_EPISODES, ORACLE_SEED = 16, 5
+
+
+@pytest.fixture(scope="module")
+def expert_rate(tiny) -> float:
+    """The continuous expert's success on the oracle test's episodes (the same keys and variations), once."""
     import jax
     import jax.numpy as jnp
 
     from envs import rollout
 
     env = envs.load(POLICY_TASK)
-    # 16 episodes: with 8, one episode is 12.5 points and a single platform-dependent physics flip (XLA:CPU codegen
-    # differs between CPUs) failed the 90% bound at D=100; on 16 the oracle keeps 15/16 at D=48 and D=100 (measured)
-    n, seed = 16, 5
-    r = evaluation.run_episodes(env, OracleAgent(env, workspace.bounds_array(), D), task=POLICY_TASK,
-                                instruction_of=env.instruction, num_episodes=n, height=32, width=32,
-                                max_keyframes=env.num_expert_keyframes, batch_size=B, seed=seed)
     expert = []
-    for s in range(0, n, B):  # the same episodes (keys, variations) with the continuous expert
+    for s in range(0, ORACLE_EPISODES, B):
         ids = jnp.arange(s, s + B)
-        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(ids)
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(ORACLE_SEED), i))(ids)
         _, s1, _, _ = rollout.compiled(env, "expert")(keys, (ids % env.num_variations).astype(jnp.int32))
         expert.append(np.asarray(rollout.compiled(env, "success")(s1)))
-    expert_rate = float(np.concatenate(expert).mean())
+    return float(np.concatenate(expert).mean())
+
+
+@pytest.mark.parametrize("D", [32, 48, 100])
+def test_oracle_keeps_expert_success(expert_rate, D):
+    """The discrete action space (voxel centres at every preset's D, 5-degree bins) can solve the task."""
+    env = envs.load(POLICY_TASK)
+    r = evaluation.run_episodes(env, OracleAgent(env, workspace.bounds_array(), D), task=POLICY_TASK,
+                                instruction_of=env.instruction, num_episodes=ORACLE_EPISODES, height=32, width=32,
+                                max_keyframes=env.num_expert_keyframes, batch_size=B, seed=ORACLE_SEED)
     assert expert_rate >= 0.75
     assert r.rate >= 0.9 * expert_rate, (D, r.rate, expert_rate)
 

@@ -47,7 +47,7 @@ def test_recovers_expert_waypoints():
     """On expert trajectories (controller output, valid frames only) the rule finds one keyframe per expert
     keyframe action, at the settled frame, where the gripper is at the expert's pose."""
     env = PickBlock()
-    B = 4
+    B = 16  # test_world.py's batch: the same compiled expert program (JAX's persistent cache shares it)
     keys = jax.random.split(jax.random.key(3), B)
     s0, s1, dense, kfs = rollout.compiled(env, "expert")(keys, np.zeros(B, np.int32))
     tp, tq = jax.vmap(env.tcp_pose)(s0)
