@@ -77,7 +77,7 @@ def main(argv=None) -> int:
 
         print("evaluating on the held-out frames ...", flush=True)
         png = os.path.join(run.workdir, "novel_views.png")
-        res = evaluate.evaluate(run.workdir, write_images=png)
+        res = evaluate.evaluate(run.workdir, write_images=png, model=summary["model"])
         write_json_atomic(os.path.join(run.workdir, "eval.json"), res)
         print(summary_lines(res, run.workdir, png), flush=True)
     return 0

@@ -24,6 +24,7 @@ import numpy as np
 from envs import cameras
 from gem3d_jax import geometry as geo
 from gem3d_jax import metrics as metrics_lib
+from gem3d_jax import rundir
 from gem3d_jax import train_utils
 from gem3d_jax.pretrain import data as data_lib
 from gem3d_jax.pretrain.train import render_fn_for, restore_model, stage_sizes
@@ -50,11 +51,16 @@ def predict(model, run, rgb, points, valid):
 
 
 def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, novel_size: int | None = None,
-             batch_size: int = 4, write_images: str | None = None) -> dict:
-    """Metrics of a trained run on its held-out episodes. ``write_images``: a PNG path for renders vs GT."""
+             batch_size: int = 4, write_images: str | None = None, model=None) -> dict:
+    """Metrics of a trained run on its held-out episodes. ``write_images``: a PNG path for renders vs GT.
+    ``model``: the run's trained model when the caller holds it (``train(...)['model']``); else restored from
+    ``workdir`` (its export, or its latest checkpoint)."""
     import envs
 
-    run, model = restore_model(workdir)
+    if model is None:
+        run, model = restore_model(workdir)
+    else:
+        run = rundir.read_run(workdir, "pretrain")
     bounds = run.model.bounds_array()
     sizes = stage_sizes(run)
     held = data_lib.load_frames(run.data, max(sizes), bounds, split="heldout")

@@ -117,8 +117,8 @@ def train(run: PretrainRun, *, progress: bool = True, stop_after: int | None = N
     """Train (or resume) the run in ``run.workdir`` on the episodes under ``run.data.root`` (collected beforehand:
     ``experiments/`` collects missing ones). ``stop_after``: return after this many steps of this call (tests use it
     to simulate an interruption). ``model``: the freshly initialised ``build_model(run)`` when the caller built it
-    already (the CLI builds it while it collects). Returns the summary of :func:`gem3d_jax.trainer.run` (without the
-    state)."""
+    already (the CLI builds it while it collects). Returns the summary of :func:`gem3d_jax.trainer.run`, its state
+    replaced by ``'model'``: the trained model (the CLI evaluates it without restoring it from disk)."""
     workdir = run.workdir
     ckpt_lib.check_config(workdir, run, ignore=ckpt_lib.RESUME_IGNORE)  # before anything is written
     check_episodes(run.data.root, run.data.tasks)
@@ -199,4 +199,5 @@ def train(run: PretrainRun, *, progress: bool = True, stop_after: int | None = N
     export = os.path.join(workdir, "export", "params.npz")
     if int(state.step) == T and not os.path.exists(export):
         state_io.save_params_npz(export, state.params, {"method": run.method, "step": T})
+    out["model"] = nnx.merge(graphdef, state.params, state.rest)
     return out
