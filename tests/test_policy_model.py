@@ -484,11 +484,12 @@ def test_local_translation_head_reads_d0_and_the_film_vector_only(cfg, batch):
     assert model.trans_head.film.in_features == cfg.token_dim + cfg.proprio_dim
     head_w = model.trans_head.film.kernel
     head_w[...] = jnp.asarray(rng.normal(scale=0.5, size=head_w[...].shape).astype(np.float32))
+    trans = nnx.jit(lambda m, *a: m(*a).trans)  # one compile for both calls (eager op-by-op is slower on CPU)
     args = obs_args(batch)
-    out = model(*args)
-    assert out.trans.shape == (args[0].shape[0],) + (cfg.D,) * 3 and np.isfinite(np.asarray(out.trans)).all()
+    out = trans(model, *args)
+    assert out.shape == (args[0].shape[0],) + (cfg.D,) * 3 and np.isfinite(np.asarray(out)).all()
     args[3] = args[3].at[:, -1].add(0.5)  # another keyframe time
-    assert np.abs(np.asarray(model(*args).trans) - np.asarray(out.trans)).max() > 1e-4
+    assert np.abs(np.asarray(trans(model, *args)) - np.asarray(out)).max() > 1e-4
     for kw, name in ((dict(trans_tokens=False), "trans_tokens"), (dict(film_proprio=True), "film_proprio"),
                      (dict(lang_film=True, trans_tokens=False, token_convs=1), "token_convs")):
         with pytest.raises(ValueError, match=f"PolicyConfig.{name}"):
