@@ -24,9 +24,10 @@ Three options of ours (PerAct has none; each off by default), tried against the 
   ``tokens=False`` (``PolicyConfig.trans_tokens``): the full-resolution input is d0 alone, without the upsampled
     token grid: a local head, a function of the voxels within its reach (and of the FiLM vector), that cannot
     recall a training layout's answer from the Perceiver's global view of the scene. Needs FiLM (else it would
-    not know the instruction). The rotation, gripper and collision heads still read x_{t+1}. Measured (``small``,
-    with FiLM + proprio and context 3, 9,000 steps, one seed): closed-loop success on new layouts 48% on
-    meat_on_grill and 40% on open_jar, against 8% and 12% with the token grid.
+    not know the instruction). The rotation, gripper and collision heads still read x_{t+1}. Measured with FiLM +
+    proprio and context 3, one seed, closed-loop success on new layouts: 86% on meat_on_grill (20 tiny
+    demonstrations, CPU; 12% with the token grid), and with ``small`` on a GPU 48% on meat_on_grill and 40% on
+    open_jar (8% and 12% with the token grid).
 Convolutions use zero 'SAME' padding (PerAct: replicate padding; we chose zeros, the voxel grid's empty space is 0).
 
 Rotation / gripper / collision (``ActionMLP``): features = [spatial softmax (3 C) + global max-pool (C)] of d0, of
