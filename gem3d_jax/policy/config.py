@@ -225,10 +225,10 @@ class PolicyConfig:
         if self.augment and 0 < self.aug_max_yaw_deg < self.aug_yaw_step_deg:
             raise ConfigError("PolicyConfig.aug_yaw_step_deg", self.aug_yaw_step_deg,
                               f"must be <= aug_max_yaw_deg={self.aug_max_yaw_deg} (else no yaw is ever drawn)")
-        if not self.lang_film and (self.film_proprio or not self.trans_tokens):
-            name, v = (("PolicyConfig.film_proprio", self.film_proprio) if self.film_proprio
-                       else ("PolicyConfig.trans_tokens", self.trans_tokens))
-            raise ConfigError(name, v, "needs lang_film=True (the FiLM that carries the instruction and proprio)")
+        for name, on in (("film_proprio", self.film_proprio), ("trans_tokens", not self.trans_tokens)):
+            if on and not self.lang_film:
+                raise ConfigError(f"PolicyConfig.{name}", getattr(self, name),
+                                  "needs lang_film=True (the FiLM that carries the instruction and proprio)")
         if not self.trans_tokens and self.token_convs:
             raise ConfigError("PolicyConfig.token_convs", self.token_convs,
                               "must be 0 with trans_tokens=False (the head does not read the token grid)")
