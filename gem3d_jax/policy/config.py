@@ -91,7 +91,8 @@ class PolicyConfig:
     trans_context: int = 0           # residual dilated (1, 2, 4, ..) Conv3D k3 blocks on the head's full-resolution
                                      # volume u before its logits (ours; PerAct: 0; heads.py)
     trans_tokens: bool = True        # the translation head reads the upsampled x_{t+1} grid (PerAct); False: d0 alone
-                                     # (a local head; ours; needs lang_film; heads.py)
+                                     # (a local head; ours; needs lang_film; heads.py). With False, distillation
+                                     # reaches the translation only through d0's 1x1 conv (heads.py says why)
     film_proprio: bool = False       # FiLM's conditioning vector is [pooled instruction, proprio] (ours; needs
                                      # lang_film): the local head's only cue for the keyframe's stage
     rot_res_deg: int = 5             # PerAct/paper: 5 degrees -> 72 bins per axis

@@ -28,6 +28,11 @@ Three options of ours (PerAct has none; each off by default), tried against the 
     proprio and context 3, one seed, closed-loop success on new layouts: 86% on meat_on_grill (20 tiny
     demonstrations, CPU; 12% with the token grid), and with ``small`` on a GPU 48% on meat_on_grill and 40% on
     open_jar (8% and 12% with the token grid).
+    What it costs GEM3D: the distillation terms act on x_t and x_{t+1} (policy/distill.py). With the token grid the
+    translation reads x_{t+1}; without it, the teacher reaches the translation only through d0, the encoder's 1x1
+    convolution of the voxelised observation, which x_t is patchified from. So with ``tokens=False`` the teacher
+    shapes the rotation, gripper and collision heads and leaves the translation a per-view, local function of what
+    the front camera sees.
 Convolutions use zero 'SAME' padding (PerAct: replicate padding; we chose zeros, the voxel grid's empty space is 0).
 
 Rotation / gripper / collision (``ActionMLP``): features = [spatial softmax (3 C) + global max-pool (C)] of d0, of
