@@ -35,7 +35,7 @@
 # EPISODES / VAL_EPISODES / MAX_KEYFRAMES / STEPS (the table's defaults), POLICY_SET ("policy.lr=1e-2 ...": --set), NAME, BUDGET (seconds for the whole command, 560),
 # PRETRAIN_ARGS (overrides for both pretraining runs), TEACHER_S (at most this many seconds of pretraining in this call:
 # the rest of the call goes to the table's units that need no teacher; the teacher resumes next call), TEACHER_BG
-# (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared), GUESS_S (cost assumed for a unit never timed, 240), COMMIT.
+# (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared), GUESS_S (cost assumed for a unit never timed, 240), GUESS_EVAL_S (the same for an evaluation, 40), COMMIT.
 # Checked end to end on CPU (2 cores), three calls each on a fresh copy of the tree with the last call's state.tar:
 # PRESET=tiny TASKS=meat_on_grill METHODS=peract,gem3d STEPS=20 EPISODES=4 VAL_EPISODES=4 MAX_KEYFRAMES=2, then
 # 1) SEEDS=0 BUDGET=580 PRETRAIN_ARGS="--train.steps 10": teacher, 2 policies, 10 evaluations, complete in 330 s;
@@ -62,6 +62,7 @@ STEPS=${STEPS:-}
 POLICY_SET=${POLICY_SET:-}  # space-separated FIELD=VALUE overrides of every policy run (experiments.table --set)
 BUDGET=${BUDGET:-560}
 GUESS_S=${GUESS_S:-240}
+GUESS_EVAL_S=${GUESS_EVAL_S:-40}  # a never-timed evaluation (small preset, H200: 26-32 s cold, 6 s warm)
 PRETRAIN_ARGS=${PRETRAIN_ARGS:-}
 STATE=${STATE:-gpu_state/state.tar}
 OUT=${OUT:-/tmp/gpu_out}
@@ -148,7 +149,8 @@ EOF
 fi
 
 # ---- the table: whatever units fit the time left
-args=(--protocol "$PROTOCOL" --preset "$PRESET" --name "$NAME" --methods "$METHODS" --seeds "$SEEDS" --guess-s "$GUESS_S")
+args=(--protocol "$PROTOCOL" --preset "$PRESET" --name "$NAME" --methods "$METHODS" --seeds "$SEEDS" --guess-s "$GUESS_S"
+      --guess-eval-s "$GUESS_EVAL_S")
 [ -n "$TASKS" ] && args+=(--tasks "$TASKS")
 [ -n "$EPISODES" ] && args+=(--episodes "$EPISODES")
 [ -n "$VAL_EPISODES" ] && args+=(--val-episodes "$VAL_EPISODES")

@@ -294,8 +294,13 @@ def check_spec(uid: str, stored: dict, expected: dict) -> None:
 class Budget:
     """Seconds left before ``limit`` (None = unlimited) and cost estimates from the units done."""
 
-    def __init__(self, limit: float | None, t0: float, units: Units, dev: str, guess: float = 0.0):
+    def __init__(self, limit: float | None, t0: float, units: Units, dev: str, guess: float = 0.0,
+                 guess_eval: float | None = None):
         self.limit, self.t0, self.units, self.dev, self.guess = limit, t0, units, dev, guess
+        # an evaluation never timed: its own guess (one evaluation costs a small fraction of a policy's training,
+        # and pricing it at the policy's guess stopped a table after a 300 s GPU policy, whose 43 MiB checkpoint
+        # could not be carried to the next call, before the 26 s evaluation that would have saved it; 2026-12-24)
+        self.guess_eval = guess if guess_eval is None else guess_eval
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.t0
@@ -358,14 +363,16 @@ class Budget:
             return rate * ctx["episodes"] * ctx["max_keyframes"] + (over if ctx.get("cold") else 0.0)
         raise KeyError(kind)
 
-    def allows(self, what: str, est: float | None) -> bool:
-        """Whether a unit estimated to take ``est`` seconds fits; one never timed is assumed to take ``guess``."""
+    def allows(self, what: str, est: float | None, guess: float | None = None) -> bool:
+        """Whether a unit estimated to take ``est`` seconds fits; one never timed (``est`` None) is assumed to take
+        ``guess`` (default: --guess-s)."""
         left = self.left()
         if est is None:
+            g = self.guess if guess is None else guess
             if self.limit is not None:
-                print(f"{what}: no cost estimate yet (nothing like it done here), assumed {self.guess:.0f} s; "
+                print(f"{what}: no cost estimate yet (nothing like it done here), assumed {g:.0f} s; "
                       f"{left:.0f} s of the budget left", flush=True)
-            return left > max(self.guess, 0.0)
+            return left > max(g, 0.0)
         return est <= left
 
 
@@ -399,7 +406,7 @@ class Table:
         self.units = Units(os.path.join(self.root, "units"))
         self.dev = device()
         self.commit = commit()
-        self.budget = Budget(args.budget_s, t0, self.units, self.dev, args.guess_s)
+        self.budget = Budget(args.budget_s, t0, self.units, self.dev, args.guess_s, args.guess_eval_s)
         self._collected: set = set()  # tasks whose demonstrations this process has collected (physics compiled)
         self.use_policy = dict(args.use_policy)
         self.teacher_dirs = dict(args.teacher)
@@ -538,9 +545,11 @@ class Table:
         n_cold = 2 * len(key.tasks)  # the first evaluation of each checkpoint and task compiles
         ests = [self.budget.estimate("eval", episodes=n, max_keyframes=self.max_keyframes, cold=i < n_cold)
                 for i, n in enumerate(group_evals)]
-        known = [e for e in [est_p] + ests if e is not None]
-        est = sum(known) if est_p is not None else None
-        if not self.budget.allows(f"policy {key.id} (+ its {len(ests)} evaluations)", est):
+        # evaluations never timed count at --guess-eval-s: a policy starts only when it and all of them fit
+        evals_s = sum(self.budget.guess_eval if e is None else e for e in ests)
+        est = est_p + evals_s if est_p is not None else None
+        if not self.budget.allows(f"policy {key.id} (+ its {len(ests)} evaluations)", est,
+                                  guess=self.budget.guess + evals_s):
             self.stopped = (f"policy {key.id} and its evaluations ({_est(est)}) do not fit the "
                             f"{self.budget.left():.0f} s left")
             return None
@@ -660,7 +669,7 @@ class Table:
         cold = task not in ev._ENVS or (os.path.abspath(prec["workdir"]), step) not in ev._AGENTS
         est = self.budget.estimate("eval", episodes=spec["episodes"], max_keyframes=self.max_keyframes, cold=cold)
         uid = eval_id(key, task, split, shift, step)
-        if not self.budget.allows(uid, est):
+        if not self.budget.allows(uid, est, guess=self.budget.guess_eval):
             self.stopped = f"{uid} ({_est(est)}) does not fit the {self.budget.left():.0f} s left"
             return None
         r = ev.evaluate_checkpoint(prec["workdir"], task, shift, episodes=spec["episodes"],
@@ -1216,6 +1225,8 @@ def parse(argv):
     a("--budget-s", type=float, default=None, help="stop cleanly before this many seconds (default: no limit)")
     a("--guess-s", type=float, default=0.0, help="with --budget-s: the seconds assumed for a unit of a kind never "
       "timed on this device (default: %(default)s, start it)")
+    a("--guess-eval-s", type=float, default=None, help="with --budget-s: the seconds assumed for an evaluation when "
+      "none was timed on this device (default: --guess-s)")
     a("--root", default=None, help="units and policies folder (default: runs/<name>)")
     a("--out", default="results", help="folder of <name>.csv/.md/.json/.png (default: %(default)s)")
     a("--use-policy", type=_use_policy, action="append", default=[], metavar="METHOD:TASK:SEED=DIR",

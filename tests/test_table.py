@@ -14,6 +14,7 @@ import math
 import os
 import re
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -206,6 +207,17 @@ def test_policy_cost_estimate_per_method_and_cold_collection(tmp_path):
     assert b2.estimate("policy", steps=1000, method="gem3d", cold=True) == pytest.approx(90.0)
     assert table.Budget(None, 0.0, table.Units(str(tmp_path / "none")), "d").estimate(
         "policy", steps=10, method="gem3d", cold=True) is None
+
+
+def test_an_evaluation_never_timed_is_priced_at_its_own_guess(tmp_path, capsys):
+    """--guess-eval-s prices a never-timed evaluation apart from --guess-s (policies), and falls back to it."""
+    u = table.Units(str(tmp_path / "units"))
+    b = table.Budget(100.0, time.perf_counter(), u, "d", guess=240.0, guess_eval=30.0)
+    assert b.guess_eval == 30.0 and b.estimate("eval", episodes=20, max_keyframes=10, cold=True) is None
+    assert b.allows("an evaluation", None, guess=b.guess_eval)  # ~100 s left > 30 s
+    assert not b.allows("a policy", None)  # the policy's guess, 240 s, does not fit
+    assert "assumed 240 s" in capsys.readouterr().out
+    assert table.Budget(100.0, 0.0, u, "d", guess=240.0).guess_eval == 240.0
 
 
 def test_set_overrides_every_policy_run_and_bad_fields_stop_early(tmp_path):
