@@ -25,9 +25,9 @@ Three options of ours (PerAct has none; each off by default), tried against the 
     token grid: a local head, a function of the voxels within its reach (and of the FiLM vector), that cannot
     recall a training layout's answer from the Perceiver's global view of the scene. Needs FiLM (else it would
     not know the instruction). The rotation, gripper and collision heads still read x_{t+1}. Measured with FiLM +
-    proprio and context 3, one seed, closed-loop success on new layouts: 86% on meat_on_grill (20 tiny
-    demonstrations, CPU; 12% with the token grid), and with ``small`` on a GPU 48% on meat_on_grill and 40% on
-    open_jar (8% and 12% with the token grid).
+    proprio and context 3, closed-loop success on new layouts: 86 / 28 / 76% on meat_on_grill over three seeds
+    (20 tiny demonstrations, CPU; 12% with the token grid), and with ``small`` on a GPU (one seed) 48% on
+    meat_on_grill and 40% on open_jar (8% and 12% with the token grid), 64% on meat_on_grill with the teacher.
     What it costs GEM3D: the distillation terms act on x_t and x_{t+1} (policy/distill.py). With the token grid the
     translation reads x_{t+1}; without it, the teacher reaches the translation only through d0, the encoder's 1x1
     convolution of the voxelised observation, which x_t is patchified from. So with ``tokens=False`` the teacher
