@@ -33,8 +33,9 @@ Units. Each finished piece of work is one JSON file under <root>/units/, written
 skips finished units; a unit that is unreadable or written for an older training of its policy is redone; one
 written under other settings (episodes, seeds, keyframes) stops the run with the difference named. --budget-s S
 estimates the next unit's cost from the units done (same device; a policy is started only when it and its
-evaluations fit; --guess-s for a kind never timed, --guess-eval-s for an evaluation) and stops before S seconds, printing what remains (exit code 3;
-0 when the table is complete); results/<name>.{csv,md,json,png} are rewritten after every unit, so a partial
+evaluations fit; --guess-s for a kind never timed, --guess-eval-s for an evaluation) and stops before S seconds,
+printing what remains (exit code 3; 0 when the table is complete); results/<name>.{csv,md,json,png} are rewritten
+after every unit, so a partial
 table is always valid ("-" and "not run" mark what is missing). benchmarks/gpu_results.sh runs it as a sequence
 of <= 10-minute GPU calls.
 
