@@ -35,9 +35,8 @@ written under other settings (episodes, seeds, keyframes) stops the run with the
 estimates the next unit's cost from the units done (same device; a policy is started only when it and its
 evaluations fit; --guess-s for a kind never timed, --guess-eval-s for an evaluation) and stops before S seconds,
 printing what remains (exit code 3; 0 when the table is complete); results/<name>.{csv,md,json,png} are rewritten
-after every unit, so a partial
-table is always valid ("-" and "not run" mark what is missing). benchmarks/gpu_results.sh runs it as a sequence
-of <= 10-minute GPU calls.
+after every unit, so a partial table is always valid ("-" and "not run" mark what is missing).
+benchmarks/gpu_results.sh runs it as a sequence of <= 10-minute GPU calls.
 
 Folders: <root> = runs/<name>; policies train in <root>/policies/<scope>__<method>__s<seed> (scope = the task, or
 multi_<tasks>), where a policy trained before (its final checkpoint present) is adopted instead of retrained;
