@@ -494,3 +494,45 @@ def test_local_translation_head_reads_d0_and_the_film_vector_only(cfg, batch):
                      (dict(lang_film=True, trans_tokens=False, token_convs=1), "token_convs")):
         with pytest.raises(ValueError, match=f"PolicyConfig.{name}"):
             dataclasses.replace(cfg, **kw)
+
+
+def test_voxel_distillation_reaches_the_local_head(cfg, batch, teacher):
+    """``distill_voxels``: the loss gains lambda * w * mean_voxels(1 - cos(conv1x1(u), F)), computed from the teacher's
+    full-resolution F (checked against a direct computation), and its gradient reaches the local translation head's
+    convolutions, which the token distillation does not touch; cached teacher tokens and a run without a teacher are
+    refused with the field's name."""
+    from gem3d_jax.policy.distill import cosine_distance, distill_lambda
+
+    # action weights 0: the loss is lambda * (L_distill + w L_vox), and the head's final conv (read by the logits
+    # and by z_vox only) gets its gradient from L_vox alone
+    vcfg = dataclasses.replace(cfg, distill="single_step", lang_film=True, film_proprio=True, trans_tokens=False,
+                               trans_context=1, distill_voxels=2.0, trans_weight=0.0, rot_weight=0.0,
+                               grip_weight=0.0, coll_weight=0.0)
+    model = PolicyModel(vcfg, rngs=nnx.Rngs(0))
+    graphdef, state = ts_mod.init_train_state(model, vcfg)
+    t_gd, t_state = teacher
+    loss = functools.partial(ts_mod.compute_loss, graphdef=graphdef, teacher_graphdef=t_gd, cfg=vcfg)
+    step = jnp.int32(0)
+
+    @jax.jit
+    def run(params):
+        def f(p):
+            total, (m, _) = loss(p, state.rest, t_state, batch, jax.random.key(1), step)
+            return total, m
+        (total, m), g = jax.value_and_grad(f, has_aux=True)(params)
+        out = nnx.merge(graphdef, params, state.rest)(*obs_args(batch))
+        F, _ = nnx.merge(t_gd, t_state)(batch["rgb"], batch["points"], batch["valid"])
+        return total, m, g, jnp.mean(cosine_distance(out.z_vox, F)), out.z_vox.shape, F.shape
+
+    total, m, g, direct, zs, fs = run(state.params)
+    assert tuple(zs) == tuple(fs) == (batch["rgb"].shape[0],) + (cfg.D,) * 3 + (cfg.teacher_dim,)
+    assert float(m["distill_vox"]) == pytest.approx(float(direct), rel=1e-4) and 0.0 < float(direct) < 2.0
+    lam = float(distill_lambda(0, vcfg.total_steps, vcfg.lambda_schedule))
+    assert float(total) == pytest.approx(lam * (float(m["distill"]) + 2.0 * float(direct)), rel=1e-4)
+    assert float(jnp.abs(g["trans_head"]["final"]["kernel"][...]).max()) > 0
+    assert float(jnp.abs(g["voxel_proj"]["kernel"][...]).max()) > 0
+    cached = dict(batch, teacher_tokens=jnp.zeros((batch["rgb"].shape[0], cfg.grid ** 3, cfg.teacher_dim)))
+    with pytest.raises(ValueError, match="distill_voxels"):
+        loss(state.params, state.rest, t_state, cached, jax.random.key(1), step)
+    with pytest.raises(ValueError, match="PolicyConfig.distill_voxels"):
+        dataclasses.replace(cfg, distill="none", distill_voxels=1.0)

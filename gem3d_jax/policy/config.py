@@ -111,6 +111,9 @@ class PolicyConfig:
     distill: str = "multi_step"      # 'multi_step' | 'single_step' | 'none' | 'pretrain_finetune'
     teacher_dim: int = 128           # width C_f of the teacher's F (paper: 128)
     lambda_schedule: tuple[float, ...] = (1.0, 0.5, 0.3, 0.2, 0.1, 0.05)  # paper; boundaries not given
+    distill_voxels: float = 0.0      # weight of a per-voxel term (ours; paper: none): the translation head's volume
+                                     # u, through a 1x1 conv to C_f, towards the teacher's full-resolution F of o_t;
+                                     # the route by which the teacher reaches a local head (trans_tokens=False)
     # --- optimisation
     total_steps: int = 12000         # paper: 12K per task (sets the lambda boundaries)
     lr: float = 1e-4                 # paper: 1e-4 AdamW
@@ -164,7 +167,8 @@ class PolicyConfig:
         spatial_softmax_temp=number(0.0, lo_open=True), head_norm=one_of(*FEATURE_NORMS), token_norm=FLAG,
         pos_init_std=number(0.0), pos_encoding=one_of("learned", "fourier"), decoder_residual=FLAG, local_head=FLAG,
         trans_weight=WEIGHT, rot_weight=WEIGHT, grip_weight=WEIGHT, coll_weight=WEIGHT,
-        distill=one_of(*DISTILL_MODES), teacher_dim=count(), lambda_schedule=seq(WEIGHT), total_steps=count(), lr=LR,
+        distill=one_of(*DISTILL_MODES), teacher_dim=count(), distill_voxels=WEIGHT, lambda_schedule=seq(WEIGHT),
+        total_steps=count(), lr=LR,
         weight_decay=number(0.0, 1.0), b1=FRACTION, b2=FRACTION, eps=number(0.0, 1.0, lo_open=True),
         grad_clip_norm=WEIGHT, lr_schedule=one_of("constant", "cosine"), warmup_frac=FRACTION,
         trans_label_sigma=WEIGHT, rot_label_sigma=WEIGHT, augment=FLAG, aug_trans_frac=number(0.0, 0.5),
@@ -230,6 +234,11 @@ class PolicyConfig:
             if on and not self.lang_film:
                 raise ConfigError(f"PolicyConfig.{name}", getattr(self, name),
                                   "needs lang_film=True (the FiLM that carries the instruction and proprio)")
+        if self.distill_voxels > 0 and not (self.uses_teacher and self.action_head == "discrete"):
+            raise ConfigError("PolicyConfig.distill_voxels", self.distill_voxels,
+                              f"needs a teacher mode ({', '.join(TEACHER_MODES)}) and action_head='discrete' (it "
+                              f"distils the translation head's volume); distill={self.distill!r}, "
+                              f"action_head={self.action_head!r}")
         if not self.trans_tokens and self.token_convs:
             raise ConfigError("PolicyConfig.token_convs", self.token_convs,
                               "must be 0 with trans_tokens=False (the head does not read the token grid)")

@@ -34,6 +34,8 @@ class PolicyOutputs:
     None with 'l2'); l2 (B, 9) regression [xyz in [-1,1] of the bounds, quat wxyz, grip, coll] (None with 'discrete');
     x_t (B, T, C) encoder tokens; x_next (B, T, C) Perceiver output grid (x_{t+1});
     z_t, z_next (B, T, C_f) their distillation projections (None unless a teacher mode is on);
+    z_vox (B, D, D, D, C_f) the translation head's volume u projected for the per-voxel distillation (None unless
+    ``cfg.distill_voxels`` > 0);
     d0 (B, D, D, D, C_v) the voxel volume the joint 3D branch reads (None unless ``cfg.aux`` is on).
     """
 
@@ -47,6 +49,7 @@ class PolicyOutputs:
     z_t: jax.Array | None
     z_next: jax.Array | None
     d0: jax.Array | None = None
+    z_vox: jax.Array | None = None
 
 
 class PolicyModel(nnx.Module):
@@ -107,6 +110,10 @@ class PolicyModel(nnx.Module):
         # One linear map C -> C_f for both x_t and x_{t+1} (paper: "a linear map"; sharing is our choice).
         self.distill_proj = (nnx.Linear(C, cfg.teacher_dim, kernel_init=fan_in_uniform, rngs=rngs)
                              if cfg.uses_teacher else None)
+        # the per-voxel distillation's 1x1 conv C_v -> C_f on u (ours, off by default: built only when on, so that the
+        # parameters of every other run draw the keys they drew before it existed)
+        self.voxel_proj = (nnx.Conv(Cv, cfg.teacher_dim, (1, 1, 1), kernel_init=fan_in_uniform, rngs=rngs)
+                           if cfg.distill_voxels > 0 else None)
         # the joint 3D branch is built last, so that every other parameter draws the same keys as without it
         self.aux_head = _aux_head(cfg, rngs)
 
@@ -123,7 +130,7 @@ class PolicyModel(nnx.Module):
         x_next = out[:, cfg.max_lang_len:]  # crop the language positions out (PerAct)
         x_grid = x_next.reshape(b, cfg.grid, cfg.grid, cfg.grid, x_next.shape[-1])
         d0 = enc["d0"]
-        trans = rot = grip = coll = l2 = None
+        trans = rot = grip = coll = l2 = z_vox = None
         T = cfg.spatial_softmax_temp
         if cfg.action_head == "discrete":
             film = None
@@ -132,6 +139,8 @@ class PolicyModel(nnx.Module):
                 if cfg.film_proprio:
                     film = jnp.concatenate([film.astype(jnp.float32), proprio.astype(jnp.float32)], axis=-1)
             trans, u = self.trans_head(x_grid, d0, film)
+            if self.voxel_proj is not None:
+                z_vox = self.voxel_proj(u.astype(jnp.float32))
             feats = pooled_features([d0, x_grid, u], T)
             if cfg.local_head:
                 feats = jnp.concatenate([feats, self._local_features(trans, trans_idx, enc["x_t"], x_next, u)], -1)
@@ -147,7 +156,7 @@ class PolicyModel(nnx.Module):
             z_t = self.distill_proj(enc["x_t"].astype(jnp.float32))
             z_next = self.distill_proj(x_next.astype(jnp.float32))
         return PolicyOutputs(trans=trans, rot=rot, grip=grip, coll=coll, l2=l2, x_t=enc["x_t"], x_next=x_next,
-                             z_t=z_t, z_next=z_next, d0=d0 if self.aux_head is not None else None)
+                             z_t=z_t, z_next=z_next, d0=d0 if self.aux_head is not None else None, z_vox=z_vox)
 
     @staticmethod
     def _film_dim(cfg: PolicyConfig) -> int:

@@ -9,8 +9,10 @@ One step, all inside ``jax.jit`` (one compile):
   3. Teacher (modes 'multi_step' / 'single_step'): the frozen extractor on the same augmented o_t (and o_{t+1}),
      F -> patchify_mean -> reference tokens, under stop_gradient; its state is a separate, non-optimised argument.
   4. Policy forward; loss = w_t CE(trans) + w_r sum_axes CE(rot) + w_g CE(grip) + w_c CE(coll)
-     (or the L2 regression) + lambda(step) * L_distill [+ aux_weight * L_aux: the joint 3D branch (``cfg.aux``,
-     GNFactor / ManiGaussian) renders d0 into the surround views, whose cameras move with the augmentation].
+     (or the L2 regression) + lambda(step) * (L_distill + distill_voxels * L_vox) [+ aux_weight * L_aux: the
+     joint 3D branch (``cfg.aux``, GNFactor / ManiGaussian) renders d0 into the surround views, whose cameras move
+     with the augmentation]. L_vox (ours, off by default): the mean over voxels of 1 - cos(1x1 conv of the
+     translation head's volume u, the teacher's F of o_t).
   5. AdamW (optax), built from the config by :func:`make_optimizer`.
 
 Parallelism: the step is a pure function of (TrainState, batch, key[, teacher_state]); every per-sample operation is
@@ -32,7 +34,7 @@ from jax.flatten_util import ravel_pytree
 
 from gem3d_jax import geometry as geo
 from gem3d_jax.policy import labels as lab
-from gem3d_jax.policy.distill import distill_lambda, distill_terms, teacher_tokens
+from gem3d_jax.policy.distill import cosine_distance, distill_lambda, distill_terms, teacher_tokens
 from gem3d_jax.policy.config import PolicyConfig
 from gem3d_jax.policy.model import PolicyOutputs
 from gem3d_jax.trainer import TrainState
@@ -282,6 +284,8 @@ def compute_loss(params, rest, teacher_state, batch: Mapping[str, jax.Array], ke
 
     teacher_state / teacher_graphdef: the frozen teacher (None in modes 'none' / 'pretrain_finetune').
     """
+    if cfg.distill_voxels > 0 and "teacher_tokens" in batch:
+        raise ValueError("distill_voxels needs the teacher's full-resolution F; cached teacher tokens do not have it")
     key_aug, key_drop = jax.random.split(key)
     with_next = cfg.distill == "multi_step"
     if cfg.augment:
@@ -301,6 +305,7 @@ def compute_loss(params, rest, teacher_state, batch: Mapping[str, jax.Array], ke
     lam = distill_lambda(step, cfg.total_steps, cfg.lambda_schedule)
     zero = jnp.zeros((), jnp.float32)
     dist = dict(distill_t=zero, distill_next=zero, distill=zero)
+    vox = zero
     if cfg.uses_teacher:
         if teacher_graphdef is None or teacher_state is None:
             raise ValueError(f"distill={cfg.distill!r} needs a teacher (graphdef, state)")
@@ -323,11 +328,15 @@ def compute_loss(params, rest, teacher_state, batch: Mapping[str, jax.Array], ke
                 raise ValueError(f"teacher volume is {tuple(F.shape[1:])}, the policy expects "
                                  f"{(cfg.D,) * 3 + (cfg.teacher_dim,)} (PolicyConfig.D / teacher_dim)")
             ref = jax.lax.stop_gradient(teacher_tokens(F.astype(jnp.float32), cfg.patch))
+            if cfg.distill_voxels > 0:
+                # every voxel counts, empty ones too: the teacher's F says where the scene is not as well
+                vox = jnp.mean(cosine_distance(out.z_vox, jax.lax.stop_gradient(F[:b].astype(jnp.float32))))
         if with_next:
             dist = distill_terms(out.z_t, ref[:b], out.z_next, ref[b:])
         else:
             dist = distill_terms(out.z_t, ref)
-    loss = metrics["loss_action"] + lam * dist["distill"]
+    dist["distill_vox"] = vox
+    loss = metrics["loss_action"] + lam * (dist["distill"] + cfg.distill_voxels * vox)
     if cfg.aux != "none":
         b = batch["rgb"].shape[0]
         if cfg.augment:  # the surround cameras move with the scene (T @ cam2world)
@@ -367,9 +376,10 @@ def make_train_step(graphdef: nnx.GraphDef, cfg: PolicyConfig,
     batch: dict of arrays with the keys of ``BATCH_KEYS`` (shapes there; next_* only needed for 'multi_step').
     key: a jax.random key; the step folds in ``train_state.step`` itself, so one base key may be passed every step.
     metrics: dict of float32 scalars: loss, loss_action, loss_trans, loss_rot (sum of the 3 axes), loss_grip,
-      loss_coll, distill_t, distill_next, distill (before lambda), distill_lambda, acc_trans (argmax == label),
-      acc_trans_1vox (within 1 voxel per axis), acc_rot (all 3 bins within +-1, circular), acc_grip, acc_coll,
-      aug_ok (fraction of samples whose augmentation draw was kept), grad_norm, param_norm, update_norm, lr.
+      loss_coll, distill_t, distill_next, distill (before lambda), distill_vox (L_vox, 0 when off), distill_lambda,
+      acc_trans (argmax == label), acc_trans_1vox (within 1 voxel per axis), acc_rot (all 3 bins within +-1,
+      circular), acc_grip, acc_coll, aug_ok (fraction of samples whose augmentation draw was kept), grad_norm,
+      param_norm, update_norm, lr.
 
     The returned function carries ``step.jitted(train_state, batch, key, teacher_state)`` (for AOT lowering or
     explicit shardings), ``step.pure`` (the same, not jitted: ``jax.vmap`` it over a seed axis), ``step.teacher_state``
