@@ -15,6 +15,7 @@ run directory written under another config and names the mismatched fields.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -106,6 +107,17 @@ def check_config(workdir: str, cfg, ignore: Sequence[str] = ()) -> None:
         )
 
 
+class _DropSaveWaitNotice(logging.Filter):
+    """Drops orbax's "Waiting for previous save to complete took N seconds" notice (logged through absl as a
+    warning): our saves are synchronous (``save`` waits for each), so the wait it reports is expected, not a problem."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.getMessage()).startswith("Waiting for previous save to complete")
+
+
+_SAVE_WAIT_FILTER = _DropSaveWaitNotice()
+
+
 class Checkpointer:
     """Save / restore pytrees of arrays at integer steps under ``<workdir>/ckpt``."""
 
@@ -115,6 +127,7 @@ class Checkpointer:
         self.keep_steps = set(int(s) for s in keep_steps)
         opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
         self._mgr = ocp.CheckpointManager(os.path.join(self.workdir, "ckpt"), options=opts)
+        logging.getLogger("absl").addFilter(_SAVE_WAIT_FILTER)  # once: a filter object is added at most once
 
     def save(self, step: int, tree: Any, force: bool = True) -> None:
         self._mgr.save(int(step), args=ocp.args.StandardSave(tree), force=force)

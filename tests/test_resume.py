@@ -216,3 +216,24 @@ def test_compile_ahead_compiles_the_next_phase_in_the_background(toy):
     r2, n2 = half(s1, batch, key)
     np.testing.assert_array_equal(s2.params["w"], r2.params["w"])
     assert float(m2["loss"]) == float(n2["loss"]) and int(s2.step) == 2
+
+
+def test_orbax_save_wait_notice_is_dropped_and_other_absl_warnings_kept(tmp_path):
+    """The trainers' synchronous saves make orbax log "Waiting for previous save to complete" as an absl warning;
+    a Checkpointer drops that one message (it means nothing to a user) and keeps every other."""
+    import io
+    import logging
+
+    from gem3d_jax import checkpoint as ckpt_lib
+
+    ckpt_lib.Checkpointer(str(tmp_path))
+    absl_logger = logging.getLogger("absl")
+    buf = io.StringIO()
+    handler = logging.StreamHandler(buf)
+    absl_logger.addHandler(handler)
+    try:
+        absl_logger.warning("Waiting for previous save to complete took 1.7 seconds. If this number is high, ...")
+        absl_logger.warning("a real problem")
+    finally:
+        absl_logger.removeHandler(handler)
+    assert buf.getvalue() == "a real problem\n"
