@@ -109,7 +109,7 @@ def train(run: PolicyRun, *, progress: bool = True, stop_after: int | None = Non
 
     table = data_lib.load_transitions(run.data, tok, sup_views=cfg.aux != "none")
     dev = table.device_arrays()
-    if teacher is not None and not cfg.augment and not cfg.distill_voxels:
+    if teacher is not None and not cfg.augment and cfg.distill_voxels == 0:
         # no augmentation: each frame's teacher tokens are fixed, so the teacher runs once per frame, not per step
         # (not with distill_voxels: its full-resolution F of every frame would not fit a table)
         t0 = time.perf_counter()
