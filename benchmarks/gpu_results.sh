@@ -49,6 +49,19 @@
 # 2026-12-23: four more calls from it (SEEDS=0,1,2; 373, 541, 513, 97 s) did seed 1 and 2 of seed 2's six tasks;
 # then three more calls (later that day, 529, 457, 213 s) finished seed 2: the committed tar is the complete table's
 # state (4.2 MiB; SEEDS=0,1,2 reruns report TABLE COMPLETE at once).
+# 2026-12-24 the small preset took the options that act (the local translation head, lr 3e-3, clipping 10, label
+# sigmas 0.5, distill_voxels 1, 9,000 steps: results/policy_learning.md). Its table is viewshift_small_v2, started
+# from two units (meat_on_grill, GEM3D and PerAct); to continue it:
+#   cp results/gpu_state/viewshift_small_v2.tar gpu_state/state.tar
+#   COMMIT=<hash> PRESET=small NAME=viewshift_small_v2 TASKS=meat_on_grill,phone_on_base,turn_tap METHODS=gem3d,peract SEEDS=0
+# The older small tables were made under the preset's earlier options; to extend one, give them back (a policy
+# directory of other settings is refused):
+#   viewshift_small        STEPS=3000 POLICY_SET="policy.lr=1e-3 policy.grad_clip_norm=0 policy.trans_label_sigma=1.0
+#                          policy.rot_label_sigma=1.0 policy.trans_tokens=true policy.lang_film=false
+#                          policy.film_proprio=false policy.trans_context=0 policy.distill_voxels=0"
+#   viewshift_small_local  STEPS=9000 POLICY_SET="policy.lr=1e-3 policy.grad_clip_norm=0 policy.trans_label_sigma=1.0
+#                          policy.rot_label_sigma=1.0 policy.distill_voxels=0"
+#   viewshift_small_dv     the same without policy.distill_voxels=0.
 set -u
 PRESET=${PRESET:-default}
 PROTOCOL=${PROTOCOL:-single_task}

@@ -180,14 +180,23 @@ def policy_preset(name: str) -> PolicyRun:
         # The first preset meant to act: 20 demonstrations at 64x64, SE(3) augmentation on, D = 32 (2 cm voxels,
         # where the oracle agent keeps the experts' success). Its optimisation options are the ones the learning
         # study chose (results/policy_learning.md; each is off in PerAct / the paper): a cosine lr with 5% warm-up,
-        # label smoothing of 1 voxel / 1 bin, a positional encoding initialised at std 0.02 (PerAct: 1, which
-        # drowns the scene content of the tokens), running standardisation of the heads' pooled features and
-        # Perceiver IO's decoder query residual.
+        # label smoothing of half a voxel / half a bin, a positional encoding initialised at std 0.02 (PerAct: 1,
+        # which drowns the scene content of the tokens), running standardisation of the heads' pooled features,
+        # Perceiver IO's decoder query residual, lr 3e-3 with the gradient norm clipped at 10 (1e-2 diverged here).
+        # The translation head is the local one (ours: trans_tokens off, FiLM of d0 by the instruction and the
+        # proprio, three dilated context blocks; heads.py), and with a teacher its volume is distilled per voxel
+        # towards the teacher's F (distill_voxels 1; inactive for PerAct). On new layouts of meat_on_grill (9,000
+        # steps, one H100, 2026-12-24): PerAct's head over the token grid 8%; the local head at lr 1e-3 64% (68% with
+        # the per-voxel term); with all of these options 92% for GEM3D and for PerAct alike
+        # (results/viewshift_small_dv_recipe.md, viewshift_small_recipe_peract.md). 9,000 steps: what those runs
+        # trained (~4.5 min a policy on one H100, with its evaluations).
         pol = policy_model("test", D=TINY_D, patch=4, max_lang_len=16, voxel_dim=16, final_dim=16, teacher_dim=16,
                            num_latents=64,
-                           latent_dim=128, depth=2, head_hidden=128, total_steps=3000, lr=1e-3,
-                           lr_schedule="cosine", warmup_frac=0.05, trans_label_sigma=1.0, rot_label_sigma=1.0,
-                           pos_init_std=0.02, head_norm="running", decoder_residual=True, augment=True)
+                           latent_dim=128, depth=2, head_hidden=128, total_steps=9000, lr=3e-3, grad_clip_norm=10.0,
+                           lr_schedule="cosine", warmup_frac=0.05, trans_label_sigma=0.5, rot_label_sigma=0.5,
+                           pos_init_std=0.02, head_norm="running", decoder_residual=True, augment=True,
+                           trans_tokens=False, lang_film=True, film_proprio=True, trans_context=3,
+                           distill_voxels=1.0)
         return PolicyRun(
             preset="small", workdir="runs/policy_small", policy=pol,
             data=PolicyDataConfig(root="runs/data_small/front", max_episodes=20),
@@ -197,7 +206,7 @@ def policy_preset(name: str) -> PolicyRun:
             # fast_compile off (the policies' default): on 2 CPU cores a batch-8 step (PerAct) takes 3.2 s at XLA's
             # default optimisation against 5.5 s at level 0, for 8 s more compiling (measured 2026-12-23); over 3,000
             # steps that is ~2 h. (Until 2026-12-23 the policy step ignored the field and always compiled so.)
-            train=PolicyTrainConfig(steps=3000, batch_size=8, log_every=50, save_fractions=(0.2, 0.4, 0.6, 0.8, 1.0),
+            train=PolicyTrainConfig(steps=9000, batch_size=8, log_every=50, save_fractions=(0.2, 0.4, 0.6, 0.8, 1.0),
                                     fast_compile=False),
             eval=EvalConfig(episodes=25, max_keyframes=10, shifts=("none", "moderate", "large"), batch_size=25),
         )

@@ -437,9 +437,12 @@ class Table:
 
         distill, kind = METHODS[key.method]
         run = configs.policy_aux(configs.policy_preset(self.preset), METHOD_AUX.get(key.method, "none"))
+        pol = run.policy.replace(distill=distill, total_steps=self.steps)
+        if not pol.uses_teacher:  # the per-voxel distillation's weight is inactive there: stored as 0, as it acts
+            pol = pol.replace(distill_voxels=0.0)
         run = dataclasses.replace(
             run, workdir=self.policy_dir(key),
-            policy=run.policy.replace(distill=distill, total_steps=self.steps),
+            policy=pol,
             data=dataclasses.replace(run.data, tasks=key.tasks),
             train=dataclasses.replace(run.train, seed=key.seed, steps=self.steps),
         )
@@ -817,7 +820,9 @@ class Table:
                 for t, d in prec["demonstrations"].items():
                     demos.setdefault(t, set()).update(d["seeds"])
         return {
-            "preset": self.preset, "preset_auto": self.args.preset_auto, "device": self.dev,
+            "preset": self.preset, "preset_auto": self.args.preset_auto,
+            # the devices the rows ran on (a report rewritten elsewhere, e.g. --report-only on a CPU, keeps them)
+            "device": ", ".join(sorted({r["device"] for r in rows})) or self.dev,
             "commits": sorted({r["commit"] for r in rows}) or [self.commit],
             "commands": sorted({r["command"] for r in rows}) or [self.command],
             "episodes": self.episodes, "val_episodes": self.val_episodes, "max_keyframes": self.max_keyframes,

@@ -499,8 +499,8 @@ def test_local_translation_head_reads_d0_and_the_film_vector_only(cfg, batch):
 def test_voxel_distillation_reaches_the_local_head(cfg, batch, teacher):
     """``distill_voxels``: the loss gains lambda * w * mean_voxels(1 - cos(conv1x1(u), F)), computed from the teacher's
     full-resolution F (checked against a direct computation), and its gradient reaches the local translation head's
-    convolutions, which the token distillation does not touch; cached teacher tokens and a run without a teacher are
-    refused with the field's name."""
+    convolutions, which the token distillation does not touch; cached teacher tokens are refused, and without a
+    teacher the weight is inactive (no projection built, the loss of weight 0)."""
     from gem3d_jax.policy.distill import cosine_distance, distill_lambda
 
     # action weights 0: the loss is lambda * (L_distill + w L_vox), and the head's final conv (read by the logits
@@ -535,4 +535,16 @@ def test_voxel_distillation_reaches_the_local_head(cfg, batch, teacher):
     with pytest.raises(ValueError, match="distill_voxels"):
         loss(state.params, state.rest, t_state, cached, jax.random.key(1), step)
     with pytest.raises(ValueError, match="PolicyConfig.distill_voxels"):
-        dataclasses.replace(cfg, distill="none", distill_voxels=1.0)
+        dataclasses.replace(vcfg, action_head="l2")
+    # PerAct from a preset that sets the weight for GEM3D: the term is off and no parameter is added
+    for w in (0.0, 1.0):
+        pcfg = dataclasses.replace(vcfg, distill="none", distill_voxels=w)
+        pm = PolicyModel(pcfg, rngs=nnx.Rngs(0))
+        assert pm.voxel_proj is None
+        p_gd, p_state = ts_mod.init_train_state(pm, pcfg)
+        total_w, (m_w, _) = ts_mod.compute_loss(p_state.params, p_state.rest, None, batch, jax.random.key(1), step,
+                                                graphdef=p_gd, teacher_graphdef=None, cfg=pcfg)
+        assert float(m_w["distill_vox"]) == 0.0
+        if w == 0.0:
+            base = float(total_w)
+    assert float(total_w) == base

@@ -397,7 +397,8 @@ COMMITTED = sorted(p[:-5] for p in os.listdir(os.path.join(os.path.dirname(__fil
 @pytest.mark.parametrize("name", COMMITTED)
 def test_committed_tables_are_consistent(name):
     """The results tables in results/ (made on other machines): averages, drops and the markdown agree with the
-    stored cells, every cell's successes match its episode count, and the CSV holds one row per reported unit."""
+    stored cells, every cell's successes match its episode count, the CSV holds one row per reported unit, and the
+    markdown names the devices of those rows."""
     base = os.path.join(os.path.dirname(__file__), "..", "results", name)
     summ = json.load(open(base + ".json"))
     _check_averages(summ, open(base + ".md").read())
@@ -412,6 +413,8 @@ def test_committed_tables_are_consistent(name):
     with open(base + ".csv") as f:
         rows = [r for r in csv.DictReader(f) if r.get("split", "report") == "report"]
     assert len(rows) == n > 0
+    # the header names the devices its rows ran on (not the machine that last rewrote the report)
+    assert f"device {', '.join(sorted({r['device'] for r in rows}))};" in open(base + ".md").read()
 
 # The figures as issue 16 gives them (verbatim), parsed independently of experiments/table.py.
 ISSUE_FIGURES = """

@@ -113,7 +113,9 @@ class PolicyConfig:
     lambda_schedule: tuple[float, ...] = (1.0, 0.5, 0.3, 0.2, 0.1, 0.05)  # paper; boundaries not given
     distill_voxels: float = 0.0      # weight of a per-voxel term (ours; paper: none): the translation head's volume
                                      # u, through a 1x1 conv to C_f, towards the teacher's full-resolution F of o_t;
-                                     # the route by which the teacher reaches a local head (trans_tokens=False)
+                                     # the route by which the teacher reaches a local head (trans_tokens=False);
+                                     # inactive without a teacher mode, like lambda_schedule (the presets set it
+                                     # for GEM3D and a PerAct run of the same preset only turns distill off)
     # --- optimisation
     total_steps: int = 12000         # paper: 12K per task (sets the lambda boundaries)
     lr: float = 1e-4                 # paper: 1e-4 AdamW
@@ -234,10 +236,9 @@ class PolicyConfig:
             if on and not self.lang_film:
                 raise ConfigError(f"PolicyConfig.{name}", getattr(self, name),
                                   "needs lang_film=True (the FiLM that carries the instruction and proprio)")
-        if self.distill_voxels > 0 and not (self.uses_teacher and self.action_head == "discrete"):
+        if self.distill_voxels > 0 and self.uses_teacher and self.action_head != "discrete":
             raise ConfigError("PolicyConfig.distill_voxels", self.distill_voxels,
-                              f"needs a teacher mode ({', '.join(TEACHER_MODES)}) and action_head='discrete' (it "
-                              f"distils the translation head's volume); distill={self.distill!r}, "
+                              f"needs action_head='discrete' (it distils the translation head's volume); "
                               f"action_head={self.action_head!r}")
         if not self.trans_tokens and self.token_convs:
             raise ConfigError("PolicyConfig.token_convs", self.token_convs,
