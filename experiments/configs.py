@@ -36,7 +36,7 @@ __all__ = ["PRESETS", "pretrain_preset", "policy_preset", "policy_aux", "AUX_SIZ
            "CollectConfig", "EvalConfig", "PolicyRun", "PolicyTrainConfig", "PretrainRun", "PretrainTrainConfig",
            "SplatConfig"]
 
-PRESETS = ("tiny", "small", "default", "paper")
+PRESETS = ("tiny", "tiny20", "small", "default", "paper")
 
 
 # ------------------------------------------------------------------------------------------------ model sizes
@@ -130,6 +130,8 @@ def pretrain_preset(name: str) -> PretrainRun:
             collect=CollectConfig(episodes=20, height=64, width=64, batch_size=20),
             train=PretrainTrainConfig(steps=2000, lr=1e-3, log_every=25, ckpt_every=500, eval_frames=16),
         )
+    if name == "tiny20":  # the CPU preset that acts uses the small teacher (the same run directory)
+        return pretrain_preset("small")
     if name == "default":
         # D=48, N=2048, U-Net (8,16,32,64) -> 128, d=7 seeds, r=(2,2,4): 343 -> 5488 points; rendering from 40%.
         model = GEM3DConfig(loss=LossConfig(render_delta=1200))
@@ -210,6 +212,22 @@ def policy_preset(name: str) -> PolicyRun:
                                     fast_compile=False),
             eval=EvalConfig(episodes=25, max_keyframes=10, shifts=("none", "moderate", "large"), batch_size=25),
         )
+    if name == "tiny20":
+        # The CPU preset that acts: the tiny policy's sizes (batch 2) on the small preset's demonstrations (20 at
+        # 64x64) and teacher, with the small preset's options that act (the local translation head, SE(3)
+        # augmentation, lr 3e-3, clipping 10, half-width labels, the per-voxel distillation with a teacher). Measured
+        # on 2 CPU cores with these options (results/policy_learning.md, PerAct, meat_on_grill, seed 0, 6,000 steps,
+        # ~1 h): 52% on new layouts at the train view, 48% under the moderate shift, 24% under the large one (50
+        # episodes each). The small teacher it distils from pretrains in about an hour on 2 cores, once.
+        small = policy_preset("small")
+        pol = policy_preset("tiny").policy.replace(
+            total_steps=6000, lr=3e-3, grad_clip_norm=10.0, trans_label_sigma=0.5, rot_label_sigma=0.5, augment=True,
+            trans_tokens=False, lang_film=True, film_proprio=True, trans_context=3, distill_voxels=1.0)
+        return PolicyRun(
+            preset="tiny20", workdir="runs/policy_tiny20", policy=pol, data=small.data, collect=small.collect,
+            train=PolicyTrainConfig(steps=6000, batch_size=2, log_every=50, save_fractions=(0.2, 0.4, 0.6, 0.8, 1.0)),
+            eval=small.eval,
+        )
     if name == "default":
         pol = policy_model("default", total_steps=2000)
         return PolicyRun(
@@ -240,6 +258,8 @@ _RAY_RANGE = dict(nerf_near=0.3, nerf_far=1.7)
 AUX_SIZES = {
     "tiny": dict(aux_hidden=32, aux_blocks=2, aux_combine_layer=2, nerf_rays=128, nerf_coarse=24, nerf_fine=8,
                  nerf_fine_depth=4, **_RAY_RANGE),
+    "tiny20": dict(aux_hidden=32, aux_blocks=2, aux_combine_layer=2, nerf_rays=128, nerf_coarse=24, nerf_fine=8,
+                   nerf_fine_depth=4, **_RAY_RANGE),  # tiny's
     "small": dict(aux_hidden=64, aux_blocks=3, aux_combine_layer=2, nerf_rays=256, nerf_coarse=32, nerf_fine=16,
                   nerf_fine_depth=8, **_RAY_RANGE),
     "default": dict(aux_hidden=128, aux_blocks=4, aux_combine_layer=3, nerf_rays=512, nerf_coarse=48, nerf_fine=16,
