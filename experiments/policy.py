@@ -107,7 +107,16 @@ def main(argv=None) -> int:
                 print(f"eval {task} shift={shift}: success {r['success']:.2f} "
                       f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}] over {r['episodes']} episodes", flush=True)
         write_json_atomic(os.path.join(run.workdir, "eval.json"), rows)
+        if run.preset == "tiny":
+            print(TINY_NOTE, flush=True)
     return 0
+
+
+# What a user of the default preset should know about the success it just printed (issue: the entry point a newcomer
+# runs); the figures are in results/policy_learning.md.
+TINY_NOTE = ("note: the tiny preset checks the pipeline in minutes (6 demonstrations at 32x32, 300 steps); it does "
+             "not act on new layouts. Policies that do: --preset tiny20 on a CPU (~1 h; 52% at the train view for "
+             "PerAct on meat_on_grill) or --preset small on one GPU (minutes; 92%).")
 
 
 if __name__ == "__main__":

@@ -147,6 +147,18 @@ def test_policy_cli_rerun_passes_the_workdir_check(tiny):
         prepare.check_workdir(prepare._resolved(changed))
 
 
+def test_policy_cli_tiny_note_names_presets_that_act():
+    """After a tiny run the policy CLI says that tiny does not act and names the presets that do: they exist, and
+    they are the ones with the local translation head and augmentation."""
+    from experiments import configs, policy
+
+    for name in ("tiny20", "small"):
+        assert f"--preset {name}" in policy.TINY_NOTE and name in configs.PRESETS
+        pol = configs.policy_preset(name).policy
+        assert not pol.trans_tokens and pol.augment
+    assert configs.policy_preset("tiny").policy.trans_tokens
+
+
 def test_fit_cli_names_bad_steps(tiny, tmp_path, capsys):
     from experiments import fit as fit_cli
 
