@@ -190,7 +190,7 @@ def policy_preset(name: str) -> PolicyRun:
         # towards the teacher's F (distill_voxels 1; inactive for PerAct). On new layouts of meat_on_grill (9,000
         # steps, one H100, 2026-12-24): PerAct's head over the token grid 8%; the local head at lr 1e-3 64% (68% with
         # the per-voxel term); with all of these options 92% for GEM3D and for PerAct alike
-        # (results/viewshift_small_dv_recipe.md, viewshift_small_recipe_peract.md). 9,000 steps: what those runs
+        # (results/viewshift_small_v2.md; results/policy_learning.md). 9,000 steps: what those runs
         # trained (~4.5 min a policy on one H100, with its evaluations).
         pol = policy_model("test", D=TINY_D, patch=4, max_lang_len=16, voxel_dim=16, final_dim=16, teacher_dim=16,
                            num_latents=64,
@@ -258,14 +258,13 @@ _RAY_RANGE = dict(nerf_near=0.3, nerf_far=1.7)
 AUX_SIZES = {
     "tiny": dict(aux_hidden=32, aux_blocks=2, aux_combine_layer=2, nerf_rays=128, nerf_coarse=24, nerf_fine=8,
                  nerf_fine_depth=4, **_RAY_RANGE),
-    "tiny20": dict(aux_hidden=32, aux_blocks=2, aux_combine_layer=2, nerf_rays=128, nerf_coarse=24, nerf_fine=8,
-                   nerf_fine_depth=4, **_RAY_RANGE),  # tiny's
     "small": dict(aux_hidden=64, aux_blocks=3, aux_combine_layer=2, nerf_rays=256, nerf_coarse=32, nerf_fine=16,
                   nerf_fine_depth=8, **_RAY_RANGE),
     "default": dict(aux_hidden=128, aux_blocks=4, aux_combine_layer=3, nerf_rays=512, nerf_coarse=48, nerf_fine=16,
                     nerf_fine_depth=8, **_RAY_RANGE),
     "paper": dict(**_RAY_RANGE),
 }
+AUX_SIZES["tiny20"] = AUX_SIZES["tiny"]  # the tiny policy's sizes
 
 
 def policy_aux(run: PolicyRun, aux: str) -> PolicyRun:
