@@ -437,12 +437,9 @@ class Table:
 
         distill, kind = METHODS[key.method]
         run = configs.policy_aux(configs.policy_preset(self.preset), METHOD_AUX.get(key.method, "none"))
-        pol = run.policy.replace(distill=distill, total_steps=self.steps)
-        if not pol.uses_teacher:  # the per-voxel distillation's weight is inactive there: stored as 0, as it acts
-            pol = pol.replace(distill_voxels=0.0)
         run = dataclasses.replace(
             run, workdir=self.policy_dir(key),
-            policy=pol,
+            policy=run.policy.replace(distill=distill, total_steps=self.steps),
             data=dataclasses.replace(run.data, tasks=key.tasks),
             train=dataclasses.replace(run.train, seed=key.seed, steps=self.steps),
         )

@@ -536,9 +536,10 @@ def test_voxel_distillation_reaches_the_local_head(cfg, batch, teacher):
         loss(state.params, state.rest, t_state, cached, jax.random.key(1), step)
     with pytest.raises(ValueError, match="PolicyConfig.distill_voxels"):
         dataclasses.replace(vcfg, action_head="l2")
-    # PerAct from a preset that sets the weight for GEM3D: the term is off and no parameter is added
+    # PerAct from a preset that sets the weight for GEM3D: the term is off, stored as 0, and no parameter is added
     for w in (0.0, 1.0):
         pcfg = dataclasses.replace(vcfg, distill="none", distill_voxels=w)
+        assert pcfg.distill_voxels == 0.0
         pm = PolicyModel(pcfg, rngs=nnx.Rngs(0))
         assert pm.voxel_proj is None
         p_gd, p_state = ts_mod.init_train_state(pm, pcfg)

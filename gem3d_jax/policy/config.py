@@ -114,8 +114,8 @@ class PolicyConfig:
     distill_voxels: float = 0.0      # weight of a per-voxel term (ours; paper: none): the translation head's volume
                                      # u, through a 1x1 conv to C_f, towards the teacher's full-resolution F of o_t;
                                      # the route by which the teacher reaches a local head (trans_tokens=False);
-                                     # inactive without a teacher mode, like lambda_schedule (the presets set it
-                                     # for GEM3D and a PerAct run of the same preset only turns distill off)
+                                     # inactive without a teacher mode: set to 0 there (the presets set it for
+                                     # GEM3D; a PerAct run of the same preset only turns distill off)
     # --- optimisation
     total_steps: int = 12000         # paper: 12K per task (sets the lambda boundaries)
     lr: float = 1e-4                 # paper: 1e-4 AdamW
@@ -184,6 +184,9 @@ class PolicyConfig:
         dtype=one_of(*DTYPES))
 
     def __post_init__(self):
+        if self.distill_voxels and self.distill not in TEACHER_MODES:
+            # inactive without a teacher: stored as 0, as it acts (a PerAct run of a preset that sets it for GEM3D)
+            object.__setattr__(self, "distill_voxels", 0.0)
         self.validate()
 
     # ----------------------------------------------------------------- derived

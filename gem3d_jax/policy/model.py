@@ -113,7 +113,7 @@ class PolicyModel(nnx.Module):
         # the per-voxel distillation's 1x1 conv C_v -> C_f on u (ours, off by default: built only when on, so that the
         # parameters of every other run draw the keys they drew before it existed)
         self.voxel_proj = (nnx.Conv(Cv, cfg.teacher_dim, (1, 1, 1), kernel_init=fan_in_uniform, rngs=rngs)
-                           if cfg.distill_voxels > 0 and cfg.uses_teacher else None)
+                           if cfg.distill_voxels > 0 else None)
         # the joint 3D branch is built last, so that every other parameter draws the same keys as without it
         self.aux_head = _aux_head(cfg, rngs)
 
