@@ -7,6 +7,7 @@ frame plus every valid control frame, at ``control_dt``), M = frames with images
 |---|---|---|
 | format_version | () int | ``FORMAT_VERSION`` |
 | task, instruction, rig | () str | task name, language instruction, rig name ('front' or 'surround8') |
+| expert_version | () int | the task's ``TaskEnv.expert_version`` at collection (optional: absent = 1) |
 | variation, seed | () int | variation index; collection seed of this episode |
 | control_dt | () float | seconds between stored frames (the keyframe rule's rate) |
 | qpos, qvel | (N, nq), (N, nv) float32 | full MuJoCo state of every stored frame (re-render any rig later) |
@@ -148,6 +149,12 @@ def read(path: str) -> Episode:
     if int(arrays["format_version"]) != FORMAT_VERSION:
         raise ValueError(f"{path} has format version {int(arrays['format_version'])}, expected {FORMAT_VERSION}")
     return Episode(path=path, arrays=arrays)
+
+
+def expert_version(path: str) -> int:
+    """The expert version an episode file was collected with (1 for files written before it was recorded)."""
+    with np.load(path, allow_pickle=False) as z:
+        return int(z["expert_version"]) if "expert_version" in z.files else 1
 
 
 def list_episodes(root: str, task: str | None = None) -> list[str]:

@@ -44,7 +44,10 @@ def heldout_data(run, episodes: int):
     from envs import episodes as ep_lib
     from envs.collect import collect
 
+    from experiments.prepare import check_expert_versions
+
     root = run.data.root.rstrip("/") + "_heldout"
+    check_expert_versions(root, run.data.tasks)
     for t in run.data.tasks:
         if len(ep_lib.list_episodes(root, t)) < episodes:
             st = collect(t, episodes, root, views="front", height=run.collect.height, width=run.collect.width,

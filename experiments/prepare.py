@@ -13,6 +13,7 @@ import os
 def _collect_missing(tasks, root: str, collect_cfg, views: str, progress: bool) -> None:
     from envs import episodes as ep_lib
 
+    check_expert_versions(root, tasks)
     missing = [t for t in tasks if not ep_lib.list_episodes(root, t)]
     if not missing:
         return
@@ -26,6 +27,28 @@ def _collect_missing(tasks, root: str, collect_cfg, views: str, progress: bool) 
         st = collect(t, collect_cfg.episodes, root, views=views, height=collect_cfg.height, width=collect_cfg.width,
                      batch_size=collect_cfg.batch_size, seed=collect_cfg.seed, progress=progress)
         print(st.summary(), flush=True)
+
+
+def check_expert_versions(root: str, tasks) -> None:
+    """DataError if the stored episodes of a task of ``tasks`` under ``root`` were collected by another version of
+    its expert than this code's (``TaskEnv.expert_version``): reusing them would train on the old expert's actions.
+    Reads the first and last file of each task (collections are whole: one version per folder)."""
+    from envs import episodes as ep_lib
+    from envs import tasks as task_lib
+    from gem3d_jax.errors import DataError
+
+    for t in tasks:
+        paths = ep_lib.list_episodes(root, t)
+        if not paths:
+            continue
+        want = task_lib.task_class(t).expert_version
+        have = sorted({ep_lib.expert_version(p) for p in (paths[0], paths[-1])})
+        if have != [want]:
+            folder = os.path.join(root, t)
+            raise DataError(f"the episodes in {folder} were collected by {t}'s expert version "
+                            f"{'/'.join(map(str, have))}, and this code's expert is version {want} (its keyframes "
+                            f"changed: envs/tasks, expert_version). Move {folder} away and rerun to collect them "
+                            f"again (nothing is deleted for you).")
 
 
 def check_workdir(run) -> None:

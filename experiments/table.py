@@ -524,6 +524,10 @@ class Table:
         """The policy's unit (trained, adopted or found), or None when the budget stops the run."""
         uid = f"policy__{key.id}"
         rec = self.policy_record(key)
+        if rec is not None and not rec.get("adopted") and (stale := stale_experts(rec)):
+            self._retire_policy(key, rec, "its demonstrations came from an older expert (" + ", ".join(
+                f"{t}: version {a}, now {b}" for t, a, b in stale) + ")")
+            rec = None
         if rec is not None and (self._has_checkpoints(rec["workdir"], rec["steps"]) or self._evals_done(key, rec)):
             return rec
         src = self._source(key)
@@ -572,6 +576,18 @@ class Table:
         self.units.put(uid, new)
         print(f"policy {key.id}: {wall:.0f} s", flush=True)
         return new
+
+    def _retire_policy(self, key: PolicyKey, rec: dict, why: str) -> None:
+        """Move a policy unit and its evaluations to units/stale/, and its training directory to
+        policies/stale/<id>-<train_id> (kept, not deleted), so that the policy is trained again."""
+        for u in [f"policy__{key.id}"] + [u for u in self.units.all() if u.startswith(f"eval__{key.id}__")]:
+            self.units.retire(u, why)
+        wd = rec.get("workdir")
+        if wd and os.path.isdir(wd) and os.path.abspath(wd) == os.path.abspath(self.policy_dir(key)):
+            dest = os.path.join(self.root, "policies", "stale", f"{key.id}-{rec.get('train_id', 'old')}")
+            os.makedirs(os.path.dirname(dest), exist_ok=True)
+            os.replace(wd, dest)
+            print(f"policy {key.id}: its old run moved to {dest}", flush=True)
 
     @staticmethod
     def _checkpoint_steps(workdir: str) -> list:
@@ -851,10 +867,23 @@ def demonstration_seeds(cfg: dict) -> dict:
         files = ep_lib.list_episodes(cfg["data"]["root"], t)[: int(cfg["data"]["max_episodes"])]
         seeds = sorted({int(m.group(1)) for f in files if (m := re.match(r"episode_(\d+)_\d+\.npz$", os.path.basename(f)))})
         if files:
-            out[t] = {"seeds": seeds, "episodes": len(files)}
+            out[t] = {"seeds": seeds, "episodes": len(files), "expert_version": ep_lib.expert_version(files[0])}
         else:
             out[t] = {"seeds": [int(cfg["collect"]["seed"])], "episodes": int(cfg["collect"]["episodes"]),
                       "assumed": True}
+    return out
+
+
+def stale_experts(rec: dict) -> list:
+    """The tasks of a policy unit whose demonstrations an older expert made: ``[(task, stored, current)]``. A unit
+    written before the version was recorded counts as version 1 (tasks.TaskEnv.expert_version)."""
+    from envs import tasks as task_lib
+
+    out = []
+    for t, d in (rec.get("demonstrations") or {}).items():
+        have, want = int(d.get("expert_version", 1)), task_lib.task_class(t).expert_version
+        if have != want:
+            out.append((t, have, want))
     return out
 
 

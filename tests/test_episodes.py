@@ -57,3 +57,24 @@ def test_image_frames_and_depth_range():
     assert episodes.image_frames(25, [7, 24]).tolist() == [0, 7, 10, 20, 24]
     with pytest.raises(ValueError, match="exceeds"):
         episodes.encode_depth(np.array([10.0]))
+
+
+def test_episodes_of_another_expert_version_are_refused(tmp_path):
+    """A folder collected by an older expert (turn_tap's v1 turned by the handle's yaw sign) is refused by name, not
+    reused; files written before the version was recorded count as version 1."""
+    from envs import tasks
+    from experiments.prepare import check_expert_versions
+    from gem3d_jax.errors import DataError
+
+    root = str(tmp_path)
+    assert tasks.task_class("turn_tap").expert_version == 2 and tasks.task_class("meat_on_grill").expert_version == 1
+    old = episodes.write_atomic(os.path.join(root, "turn_tap", "episode_0_00000.npz"), _arrays())
+    episodes.write_atomic(os.path.join(root, "meat_on_grill", "episode_0_00000.npz"), _arrays())
+    assert episodes.expert_version(old) == 1
+    check_expert_versions(root, ["meat_on_grill", "close_jar"])  # version 1 and no files: nothing to refuse
+    with pytest.raises(DataError, match=r"turn_tap's expert version 1, and this code's expert is version 2") as e:
+        check_expert_versions(root, ["meat_on_grill", "turn_tap"])
+    assert os.path.join(root, "turn_tap") in str(e.value) and os.path.exists(old)  # named, and nothing deleted
+    episodes.write_atomic(old, dict(_arrays(), expert_version=2))
+    check_expert_versions(root, ["turn_tap"])
+    assert episodes.expert_version(old) == 2

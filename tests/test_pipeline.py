@@ -11,7 +11,7 @@ import re
 import numpy as np
 import pytest
 
-from envs import episodes
+from envs import episodes, tasks
 from gem3d_jax import checkpoint as ckpt_lib
 from gem3d_jax.train_utils import read_metrics
 
@@ -30,6 +30,7 @@ def test_collection_wrote_valid_episodes(tiny):
         assert set(ep.keyframes.tolist()) <= set(ep.image_frames.tolist())
         assert ep.image_frames[0] == 0 and np.all(np.diff(ep.image_frames) > 0)
         assert bool(ep["success"])
+        assert int(ep["expert_version"]) == tasks.task_class(task).expert_version
         # every 10th frame has images (demo augmentation starts)
         assert set(range(0, ep.num_frames, episodes.IMAGE_EVERY)) <= set(ep.image_frames.tolist())
 

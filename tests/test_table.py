@@ -243,6 +243,48 @@ def test_set_overrides_every_policy_run_and_bad_fields_stop_early(tmp_path):
         table.parse(["--set", "policy.lr"])
 
 
+def test_a_policy_of_an_older_expert_is_retrained(tmp_path, monkeypatch):
+    """A policy unit whose demonstrations an older expert made (turn_tap's expert is version 2; units written before
+    the version was recorded count as 1) is retired with its evaluations and its run kept under stale/, and the
+    policy is trained again; an up-to-date unit (meat_on_grill, version 1) is kept."""
+    from experiments import prepare
+
+    args = table.parse(["--preset", "tiny", "--tasks", "turn_tap,meat_on_grill", "--methods", "peract"])
+    args.preset_auto, args.name, args.root = None, "t", str(tmp_path / "t")
+    t = table.Table(args, "cmd", 0.0)
+    tap, meat = (k for k in t.keys)
+    assert (tap.scope, meat.scope) == ("turn_tap", "meat_on_grill")
+    demos = {"turn_tap": {"seeds": [0], "episodes": 6}, "meat_on_grill": {"seeds": [0], "episodes": 6}}
+    for key in (tap, meat):
+        wd = t.policy_dir(key)
+        os.makedirs(wd)
+        open(os.path.join(wd, "metrics.jsonl"), "w").write("{}\n")
+        rec = dict(kind="policy", spec=t._policy_spec(key), workdir=wd, steps=[240, 300], train_id="abc",
+                   adopted=False, demonstrations={key.scope: demos[key.scope]})
+        t.units.put(f"policy__{key.id}", rec)
+        t.units.put(table.eval_id(key, key.scope, "report", "none", 300), dict(kind="eval", train_id="abc"))
+    assert table.stale_experts(t.units.get(f"policy__{tap.id}")) == [("turn_tap", 1, 2)]
+    assert table.stale_experts(t.units.get(f"policy__{meat.id}")) == []
+    assert table.stale_experts({"demonstrations": {"turn_tap": {"expert_version": 2}}}) == []
+
+    class Retrain(Exception):
+        pass
+
+    def stop(run, progress=True):
+        raise Retrain(run.data.tasks)
+
+    monkeypatch.setattr(prepare, "policy_data", stop)
+    with pytest.raises(Retrain):
+        t.ensure_policy(tap, [])
+    left = os.listdir(t.units.folder)
+    assert f"policy__{tap.id}.json" not in left and not [u for u in left if u.startswith(f"eval__{tap.id}")]
+    assert sorted(os.listdir(os.path.join(t.units.folder, "stale"))) == sorted(
+        [f"policy__{tap.id}.json", table.eval_id(tap, "turn_tap", "report", "none", 300) + ".json"])
+    moved = os.path.join(args.root, "policies", "stale", f"{tap.id}-abc", "metrics.jsonl")
+    assert os.path.exists(moved) and not os.path.exists(t.policy_dir(tap))
+    assert f"policy__{meat.id}.json" in left and os.path.isdir(t.policy_dir(meat))
+
+
 def test_relative_drop_by_hand():
     assert table.relative_drop(0.5, 0.3) == pytest.approx(0.4)
     assert table.relative_drop(0.0, 0.1) is None and table.relative_drop(None, 0.1) is None

@@ -235,6 +235,20 @@ def test_expert_keyframes_well_formed(name):
     g = assert_keyframes_well_formed(k)
 
 
+def test_turn_tap_expert_turns_one_way():
+    """The turn keyframe is the grasp yaw + 110 deg on every row, whatever the handle's yaw: a direction chosen from
+    the world yaw would give the same view under the policy's yaw augmentation turns of both signs."""
+    from gem3d_jax.geometry.quaternion import quat_yaw
+
+    r = _rollout("turn_tap")
+    yaw = np.asarray(quat_yaw(jnp.asarray(r["expert"].quat)))[:N_EXPERT]  # (rows, K)
+    grasp, turned = yaw[:, 1], yaw[:, 2]
+    assert (grasp > 0).any() and (grasp < 0).any(), f"the rows should hold handle yaws of both signs: {grasp}"
+    delta = np.rad2deg(np.angle(np.exp(1j * (turned - grasp))))
+    np.testing.assert_allclose(delta, 110.0, atol=0.5)
+    np.testing.assert_allclose(yaw[:, 3:], np.broadcast_to(turned[:, None], yaw[:, 3:].shape), atol=1e-5)  # release and retreat keep the turned yaw
+
+
 # ---------------------------------------------------------------------------------------------- smoke
 @pytest.mark.parametrize("name", tasks.VIEWSHIFT_TASKS)
 def test_smoke_shapes_step_render_colours(name):

@@ -28,6 +28,10 @@ class TaskEnv(TabletopEnv, abc.ABC):
 
     num_expert_keyframes: int = 0
     scene_name: str = ""
+    # Raised by one whenever a task's scripted expert changes the keyframes it gives for the same layout. Episodes
+    # record it (``expert_version``) and experiments.prepare refuses a data folder of another version, so demos of an
+    # older expert are never mixed with, or silently reused for, a newer one.
+    expert_version: int = 1
     # MuJoCo's friction-to-normal impedance ratio (option/impratio; MuJoCo's default is 1). Soft friction lets a
     # grasped object creep down between the pads under its weight (measured in MJX at impratio 1: lids turned
     # edge-on within one transport, 1 in 3 close_jar episodes failed); impratio 3 stiffens friction 3x and stops

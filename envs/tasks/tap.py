@@ -16,8 +16,8 @@ Variations: 0 left, 1 right. Handle angles start at random in [-45, 45] deg; ``s
 them. Success (RLBench's JointCondition): the target handle turned by more than pi/2 from its initial angle,
 |q - q0| > pi/2. Nothing-grasped is not part of it (as in RLBench).
 Expert (5 keyframes): above the handle's hub, grasp the bar across its width at the hub (the TCP on the hinge
-axis, so turning the gripper about its approach axis turns the handle without translating), turn by 110 deg,
-release, retreat straight up.
+axis, so turning the gripper about its approach axis turns the handle without translating), turn by 110 deg
+counter-clockwise seen from above (always the same way: see ``expert_keyframes``), release, retreat straight up.
 """
 
 from __future__ import annotations
@@ -107,6 +107,7 @@ class TurnTap(TapScene):
     name = "turn_tap"
     num_variations = 2
     num_expert_keyframes = 5
+    expert_version = 2  # 2: the turn is always counter-clockwise (1: its sign followed the handle's yaw)
 
     @classmethod
     def instruction_for(cls, variation: int) -> str:
@@ -124,8 +125,12 @@ class TurnTap(TapScene):
         b = jnp.asarray(self.handle_bodies)[t]
         hub = state.data.xpos[b]
         yaw = fold_yaw(quat_yaw(state.data.xquat[b]))  # TCP x along the bar: fingers close across it
-        # turn towards zero yaw's side so that the final yaw stays within (-pi, pi) of the start
-        turn = jnp.where(yaw > 0, -TURN, TURN)
+        # Always counter-clockwise seen from above. The hinge has no limit, so either direction succeeds, and the
+        # mocap's slerp takes the 110-degree path either way. The direction must not depend on the handle's world
+        # yaw: under the policy's yaw augmentation (+-45 deg) the same augmented view would then come with turns of
+        # either sign. A rule on the sign of the folded yaw made the turn, release and retreat labels bimodal; the
+        # best achievable turn-sign accuracy under that augmentation was 76%.
+        turn = TURN
         h3 = jnp.array([hub[0], hub[1], 0.0])
         grasp_z = hub[2] + 0.002
         return keyframes(
