@@ -54,6 +54,9 @@
 # from two units (meat_on_grill, GEM3D and PerAct); to continue it:
 #   cp results/gpu_state/viewshift_small_v2.tar gpu_state/state.tar
 #   COMMIT=<hash> PRESET=small NAME=viewshift_small_v2 TASKS=meat_on_grill,phone_on_base,turn_tap METHODS=gem3d,peract SEEDS=0
+# Later that day turn_tap's expert changed (version 2: the turn is always counter-clockwise; envs/tasks/tap.py). The
+# same command now retires the table's two turn_tap policies of the old expert (units to units/stale/, runs to
+# policies/stale/) and trains them again: two more calls, one per policy.
 # The older small tables were made under the preset's earlier options; to extend one, give them back (a policy
 # directory of other settings is refused):
 #   viewshift_small        STEPS=3000 POLICY_SET="policy.lr=1e-3 policy.grad_clip_norm=0 policy.trans_label_sigma=1.0

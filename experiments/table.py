@@ -523,11 +523,7 @@ class Table:
     def ensure_policy(self, key: PolicyKey, group_evals: list) -> dict | None:
         """The policy's unit (trained, adopted or found), or None when the budget stops the run."""
         uid = f"policy__{key.id}"
-        rec = self.policy_record(key)
-        if rec is not None and not rec.get("adopted") and (stale := stale_experts(rec)):
-            self._retire_policy(key, rec, "its demonstrations came from an older expert (" + ", ".join(
-                f"{t}: version {a}, now {b}" for t, a, b in stale) + ")")
-            rec = None
+        rec = self._current_policy_record(key)
         if rec is not None and (self._has_checkpoints(rec["workdir"], rec["steps"]) or self._evals_done(key, rec)):
             return rec
         src = self._source(key)
@@ -576,6 +572,16 @@ class Table:
         self.units.put(uid, new)
         print(f"policy {key.id}: {wall:.0f} s", flush=True)
         return new
+
+    def _current_policy_record(self, key: PolicyKey) -> dict | None:
+        """The policy's unit, or None after retiring it (``_retire_policy``) when an older expert made its
+        demonstrations (a policy adopted with --use-policy is the user's and is kept)."""
+        rec = self.policy_record(key)
+        if rec is not None and not rec.get("adopted") and (stale := stale_experts(rec)):
+            self._retire_policy(key, rec, "its demonstrations came from an older expert (" + ", ".join(
+                f"{t}: version {a}, now {b}" for t, a, b in stale) + ")")
+            return None
+        return rec
 
     def _retire_policy(self, key: PolicyKey, rec: dict, why: str) -> None:
         """Move a policy unit and its evaluations to units/stale/, and its training directory to
@@ -718,6 +724,8 @@ class Table:
 
     # ---------------------------------------------------------------- the loop
     def run(self) -> None:
+        for key in self.keys:  # every stale policy first, so that no report shows an older expert's cells
+            self._current_policy_record(key)
         for key in self.keys:
             group = [self.val_episodes] * 2 * len(key.tasks) + [self.episodes] * len(key.tasks) * len(self.shifts)
             prec = self.ensure_policy(key, group)

@@ -127,9 +127,7 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
         geoms.append(c[1] if has_seg else None)
     # the fused clouds differ in size per frame: pad them to one shape (masked) so Chamfer compiles once
     full_pad, full_mask = _pad_clouds(full)
-    cd = jax.jit(geo.chamfer_l2)
-    cd_full = np.array([float(cd(jnp.asarray(preds[a]), full_pad[a], jnp.asarray(masks[a]), full_mask[a]))
-                        for a in range(len(idx))])
+    cd_full = np.asarray(_chamfer_rows(jnp.asarray(preds), jnp.asarray(masks), full_pad, full_mask))
     gt_sub = held.gt[idx, :n_final]
     gt_sub_mask = held.gt_mask[idx, :n_final]
     cross = np.asarray(_cross_chamfer(jnp.asarray(preds), jnp.asarray(masks), jnp.asarray(gt_sub), jnp.asarray(gt_sub_mask)))
@@ -138,9 +136,9 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
     rng = np.random.default_rng(0)
     tr = tr[rng.choice(len(tr), min(len(tr), 16384), replace=False)]
     mi, mv = geo.farthest_point_sample(jnp.asarray(tr), jnp.ones(len(tr), bool), n_final)
-    mean_cloud = jnp.asarray(tr)[mi]
-    ones = jnp.ones(mean_cloud.shape[0], bool)
-    cd_mean = np.array([float(cd(mean_cloud, full_pad[a], ones, full_mask[a])) for a in range(len(idx))])
+    mean_cloud = np.asarray(tr)[np.asarray(mi)]
+    cd_mean = np.asarray(_chamfer_rows(jnp.broadcast_to(jnp.asarray(mean_cloud), (F,) + mean_cloud.shape),
+                                       jnp.ones((F, mean_cloud.shape[0]), bool), full_pad, full_mask))
     # how well the points follow the movable objects (the episodes' segmentation names each point's geom)
     cover, cover_mean = [], []
     for a, i in enumerate(idx):
@@ -152,11 +150,8 @@ def evaluate(workdir: str, *, frames: int | None = None, novel_views: int = 18, 
         cover_mean.append(object_coverage(np.asarray(mean_cloud), full[a], geoms[a], objs))
     cover, cover_mean = _coverage_fractions(cover), _coverage_fractions(cover_mean)
 
-    psnr_full = np.asarray(metrics_lib.psnr(jnp.asarray(renders), jnp.asarray(gts)))  # (F, V)
-    # PSNR over the pixels that see the workspace (the Gaussians cannot reproduce the floor outside the bounds)
-    psnr = np.asarray(metrics_lib.psnr(jnp.asarray(renders), jnp.asarray(gts), mask=jnp.asarray(masks_px),
-                                       min_mse=1e-10))  # (F, V)
-    ssim = np.asarray(metrics_lib.ssim(jnp.asarray(renders), jnp.asarray(gts))) if hs >= 11 else np.full_like(psnr, np.nan)
+    psnr_full, psnr, ssim = map(np.asarray, _image_metrics(jnp.asarray(renders), jnp.asarray(gts),
+                                                           jnp.asarray(masks_px)))  # each (F, V)
     diag = np.diag(cross)
     pairs_ok = float("nan")
     # fraction of ordered pairs (a, b) of frames from *different* episodes (different object layouts) with
@@ -227,6 +222,25 @@ def _coverage_fractions(counts: list[dict]) -> dict[str, float]:
     names = counts[0].keys() if counts else ()
     tot = {n: (sum(c[n][0] for c in counts), sum(c[n][1] for c in counts)) for n in names}
     return {n: hit / n_pts for n, (hit, n_pts) in tot.items() if n_pts > 0}
+
+
+@jax.jit
+def _chamfer_rows(preds, masks, clouds, cmasks):
+    """(F,) Chamfer-L2 of each frame's prediction (F, N, 3) against its own cloud (F, P, 3), both masked: one
+    compiled program for the frames (a jitted call per frame, indexing the padded clouds eagerly, compiled a
+    dozen small programs of its own on an empty cache)."""
+    return jax.vmap(geo.chamfer_l2)(preds, clouds, masks, cmasks)
+
+
+@jax.jit
+def _image_metrics(renders, gts, masks_px):
+    """(F, V) PSNR over the whole image, PSNR over the pixels that see the workspace (the Gaussians cannot
+    reproduce the floor outside the bounds; MSE floored at 1e-10) and SSIM (NaN below SSIM's 11-pixel window) of
+    renders against ground truth (F, V, H, W, 3); one program, where eager metrics compiled one per operation."""
+    psnr_full = metrics_lib.psnr(renders, gts)
+    psnr = metrics_lib.psnr(renders, gts, mask=masks_px, min_mse=1e-10)
+    ssim = metrics_lib.ssim(renders, gts) if renders.shape[-2] >= 11 else jnp.full_like(psnr, jnp.nan)
+    return psnr_full, psnr, ssim
 
 
 @jax.jit
