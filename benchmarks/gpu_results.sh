@@ -35,7 +35,9 @@
 # EPISODES / VAL_EPISODES / MAX_KEYFRAMES / STEPS (the table's defaults), POLICY_SET ("policy.lr=1e-2 ...": --set), NAME, BUDGET (seconds for the whole command, 560),
 # PRETRAIN_ARGS (overrides for both pretraining runs), TEACHER_S (at most this many seconds of pretraining in this call:
 # the rest of the call goes to the table's units that need no teacher; the teacher resumes next call), TEACHER_BG
-# (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared), GUESS_S (cost assumed for a unit never timed, 240), GUESS_EVAL_S (the same for an evaluation, 40), COMMIT.
+# (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared), GUESS_S (cost assumed for a unit never timed, 240), GUESS_EVAL_S (the same for an evaluation, 40), COMMIT,
+# PARALLEL (1; N: N tables side by side on the one GPU over disjoint task groups of the same units folder, each with
+# 0.9/N of its memory, planning every unit at COST_SCALE times its timed cost: 1.5 when PARALLEL > 1; not yet run on a GPU).
 # Checked end to end on CPU (2 cores), three calls each on a fresh copy of the tree with the last call's state.tar:
 # PRESET=tiny TASKS=meat_on_grill METHODS=peract,gem3d STEPS=20 EPISODES=4 VAL_EPISODES=4 MAX_KEYFRAMES=2, then
 # 1) SEEDS=0 BUDGET=580 PRETRAIN_ARGS="--train.steps 10": teacher, 2 policies, 10 evaluations, complete in 330 s;
@@ -81,6 +83,8 @@ GUESS_S=${GUESS_S:-240}
 GUESS_EVAL_S=${GUESS_EVAL_S:-40}  # a never-timed evaluation (small preset, H200: 26-32 s cold, 6 s warm)
 PRETRAIN_ARGS=${PRETRAIN_ARGS:-}
 STATE=${STATE:-gpu_state/state.tar}
+PARALLEL=${PARALLEL:-1}  # tables side by side on the device, over disjoint task groups (1: one table)
+COST_SCALE=${COST_SCALE:-$( [ "$PARALLEL" -gt 1 ] && echo 1.5 || echo 1)}  # their planning cost factor
 OUT=${OUT:-/tmp/gpu_out}
 if [ -z "${NAME:-}" ]; then
   if [ "$PROTOCOL" = single_task ]; then NAME=viewshift_$PRESET; else NAME=viewshift_multi_$PRESET; fi
@@ -173,7 +177,38 @@ args=(--protocol "$PROTOCOL" --preset "$PRESET" --name "$NAME" --methods "$METHO
 [ -n "$MAX_KEYFRAMES" ] && args+=(--max-keyframes "$MAX_KEYFRAMES")
 [ -n "$STEPS" ] && args+=(--steps "$STEPS")
 for kv in $POLICY_SET; do args+=(--set "$kv"); done
-if [ -n "$METHODS" ] && [ "$(left)" -gt 60 ]; then
+if [ -n "$METHODS" ] && [ "$(left)" -gt 60 ] && [ "$PARALLEL" -gt 1 ]; then
+  # PARALLEL tables side by side on the one device, over disjoint task groups (round robin) of the same units
+  # folder; each plans at COST_SCALE times the units' timed costs, since they share the GPU (and its memory)
+  mapfile -t GROUPS_ < <(python3 - "$TASKS" "$PROTOCOL" "$PARALLEL" <<'EOF2'
+import sys
+from experiments.table import ABLATION_TASKS, PAPER_TASKS
+tasks = [t for t in sys.argv[1].split(",") if t] or list(PAPER_TASKS if sys.argv[2] == "single_task" else ABLATION_TASKS)
+p = min(int(sys.argv[3]), len(tasks))
+print("\n".join(",".join(tasks[i::p]) for i in range(p)))
+EOF2
+)
+  base=()  # the table's arguments without --tasks
+  skip=0
+  for a in "${args[@]}"; do
+    if [ "$skip" = 1 ]; then skip=0; continue; fi
+    if [ "$a" = --tasks ]; then skip=1; continue; fi
+    base+=("$a")
+  done
+  frac=$(python3 -c "print(f'{0.9 / ${#GROUPS_[@]}:.2f}')")
+  pids=(); i=0
+  b=$(( $(left) - 40 ))
+  for g in "${GROUPS_[@]}"; do
+    XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout "$(tmo 25)" python3 -m experiments.table "${base[@]}" --tasks "$g" \
+        --budget-s "$b" --cost-scale "$COST_SCALE" > "$LOG/table_$i.txt" 2>&1 &
+    pids+=($!); i=$((i + 1))
+  done
+  i=0
+  for p in "${pids[@]}"; do
+    wait "$p"; note "table $i (${GROUPS_[$i]}) rc $? ($(grep -E '^TABLE' "$LOG/table_$i.txt" | tail -1))"; i=$((i + 1))
+  done
+  cat "$LOG"/table_*.txt > "$LOG/table.txt"
+elif [ -n "$METHODS" ] && [ "$(left)" -gt 60 ]; then
   timeout "$(tmo 25)" python3 -m experiments.table "${args[@]}" --budget-s $(( $(left) - 40 )) \
       > "$LOG/table.txt" 2>&1
   note "table rc $? ($(grep -E '^TABLE' "$LOG/table.txt" | tail -1))"

@@ -295,8 +295,11 @@ class Budget:
     """Seconds left before ``limit`` (None = unlimited) and cost estimates from the units done."""
 
     def __init__(self, limit: float | None, t0: float, units: Units, dev: str, guess: float = 0.0,
-                 guess_eval: float | None = None):
+                 guess_eval: float | None = None, scale: float = 1.0):
         self.limit, self.t0, self.units, self.dev, self.guess = limit, t0, units, dev, guess
+        # every cost is planned at `scale` times its estimate or guess: tables run side by side on one device
+        # (benchmarks/gpu_results.sh PARALLEL) each go slower than the units timed alone
+        self.scale = float(scale)
         # an evaluation never timed: its own guess (one evaluation costs a small fraction of a policy's training,
         # and pricing it at the policy's guess stopped a table after a 300 s GPU policy, whose 43 MiB checkpoint
         # could not be carried to the next call, before the 26 s evaluation that would have saved it; 2026-12-24)
@@ -368,12 +371,12 @@ class Budget:
         ``guess`` (default: --guess-s)."""
         left = self.left()
         if est is None:
-            g = self.guess if guess is None else guess
+            g = (self.guess if guess is None else guess) * self.scale
             if self.limit is not None:
                 print(f"{what}: no cost estimate yet (nothing like it done here), assumed {g:.0f} s; "
                       f"{left:.0f} s of the budget left", flush=True)
             return left > max(g, 0.0)
-        return est <= left
+        return est * self.scale <= left
 
 
 # ------------------------------------------------------------------------------------------------ the table
@@ -406,7 +409,8 @@ class Table:
         self.units = Units(os.path.join(self.root, "units"))
         self.dev = device()
         self.commit = commit()
-        self.budget = Budget(args.budget_s, t0, self.units, self.dev, args.guess_s, args.guess_eval_s)
+        self.budget = Budget(args.budget_s, t0, self.units, self.dev, args.guess_s, args.guess_eval_s,
+                             args.cost_scale)
         self._collected: set = set()  # tasks whose demonstrations this process has collected (physics compiled)
         self.use_policy = dict(args.use_policy)
         self.teacher_dirs = dict(args.teacher)
@@ -1266,6 +1270,8 @@ def parse(argv):
       "timed on this device (default: %(default)s, start it)")
     a("--guess-eval-s", type=float, default=None, help="with --budget-s: the seconds assumed for an evaluation when "
       "none was timed on this device (default: --guess-s)")
+    a("--cost-scale", type=float, default=1.0, help="with --budget-s: plan every unit at this many times its "
+      "estimate (tables sharing one device run slower than their units were timed; default: %(default)s)")
     a("--root", default=None, help="units and policies folder (default: runs/<name>)")
     a("--out", default="results", help="folder of <name>.csv/.md/.json/.png (default: %(default)s)")
     a("--use-policy", type=_use_policy, action="append", default=[], metavar="METHOD:TASK:SEED=DIR",
@@ -1291,6 +1297,8 @@ def parse(argv):
     for item in args.policy_set:
         if "=" not in item or not item.split("=", 1)[0].strip():
             p.error(f"--set takes FIELD=VALUE (e.g. policy.lr=1e-2), got {item!r}")
+    if not args.cost_scale > 0:
+        p.error(f"--cost-scale must be positive, got {args.cost_scale}")
     for flag in ("episodes", "val_episodes", "max_keyframes", "steps", "batch_size"):
         v = getattr(args, flag)
         if v is not None and v <= 0:

@@ -218,6 +218,12 @@ def test_an_evaluation_never_timed_is_priced_at_its_own_guess(tmp_path, capsys):
     assert not b.allows("a policy", None)  # the policy's guess, 240 s, does not fit
     assert "assumed 240 s" in capsys.readouterr().out
     assert table.Budget(100.0, 0.0, u, "d", guess=240.0).guess_eval == 240.0
+    # --cost-scale: tables sharing a device plan each unit at a multiple of its estimate and of the guesses
+    shared = table.Budget(100.0, time.perf_counter(), u, "d", guess=240.0, guess_eval=30.0, scale=4.0)
+    assert not shared.allows("an evaluation", None, guess=shared.guess_eval)  # 120 s > ~100 s left
+    assert shared.allows("a unit", 20.0) and not shared.allows("a unit", 30.0)  # 80 s fits, 120 s does not
+    with pytest.raises(SystemExit):
+        table.parse(["--cost-scale", "0"])
 
 
 def test_set_overrides_every_policy_run_and_bad_fields_stop_early(tmp_path):
