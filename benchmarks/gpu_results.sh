@@ -37,7 +37,9 @@
 # the rest of the call goes to the table's units that need no teacher; the teacher resumes next call), TEACHER_BG
 # (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared), GUESS_S (cost assumed for a unit never timed, 240), GUESS_EVAL_S (the same for an evaluation, 40), COMMIT,
 # PARALLEL (1; N: N tables side by side on the one GPU over disjoint task groups of the same units folder, each with
-# 0.9/N of its memory, planning every unit at COST_SCALE times its timed cost: 1.5 when PARALLEL > 1; not yet run on a GPU).
+# 0.9/N of its memory, planning every unit at COST_SCALE times its timed cost: 1.5 when PARALLEL > 1; not yet run on a GPU;
+# on CPU, PRESET=tiny TASKS=meat_on_grill,phone_on_base METHODS=peract STEPS=20 EPISODES=4 VAL_EPISODES=4
+# MAX_KEYFRAMES=2 PARALLEL=2: both tables complete in 72 and 87 s, and the one report and state.tar hold both tasks).
 # Checked end to end on CPU (2 cores), three calls each on a fresh copy of the tree with the last call's state.tar:
 # PRESET=tiny TASKS=meat_on_grill METHODS=peract,gem3d STEPS=20 EPISODES=4 VAL_EPISODES=4 MAX_KEYFRAMES=2, then
 # 1) SEEDS=0 BUDGET=580 PRETRAIN_ARGS="--train.steps 10": teacher, 2 policies, 10 evaluations, complete in 330 s;
