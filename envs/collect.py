@@ -97,7 +97,7 @@ def episode_arrays(env, s0_qpos, dense_np: dict, kfs_np: dict, success: bool, *,
     out.update(
         format_version=np.asarray(episodes.FORMAT_VERSION),
         task=np.asarray(task),
-        expert_version=np.asarray(env.expert_version),
+        expert_version=np.asarray(getattr(env, "expert_version", 1)),
         instruction=np.asarray(env.instruction(variation)),
         variation=np.asarray(variation),
         seed=np.asarray(seed),
