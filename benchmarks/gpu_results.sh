@@ -36,7 +36,8 @@
 # PRETRAIN_ARGS (overrides for both pretraining runs), TEACHER_S (at most this many seconds of pretraining in this call:
 # the rest of the call goes to the table's units that need no teacher; the teacher resumes next call), TEACHER_BG
 # (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared), GUESS_S (cost assumed for a unit never timed, 240), GUESS_EVAL_S (the same for an evaluation, 40), COMMIT,
-# PARALLEL (1; N: N tables side by side on the one GPU over disjoint task groups of the same units folder, each with
+# PARALLEL (1; N: N tables side by side on the one GPU over disjoint groups of the tasks, or of the methods with
+# PARALLEL_BY=methods (the multi-task protocol's only split), sharing one units folder, each with
 # 0.9/N of its memory, planning every unit at COST_SCALE times its timed cost: 1.5 when PARALLEL > 1; not yet run on a GPU;
 # on CPU, PRESET=tiny TASKS=meat_on_grill,phone_on_base METHODS=peract STEPS=20 EPISODES=4 VAL_EPISODES=4
 # MAX_KEYFRAMES=2 PARALLEL=2: both tables complete in 72 and 87 s, and the one report and state.tar hold both tasks).
@@ -85,7 +86,8 @@ GUESS_S=${GUESS_S:-240}
 GUESS_EVAL_S=${GUESS_EVAL_S:-40}  # a never-timed evaluation (small preset, H200: 26-32 s cold, 6 s warm)
 PRETRAIN_ARGS=${PRETRAIN_ARGS:-}
 STATE=${STATE:-gpu_state/state.tar}
-PARALLEL=${PARALLEL:-1}  # tables side by side on the device, over disjoint task groups (1: one table)
+PARALLEL=${PARALLEL:-1}  # tables side by side on the device, over disjoint task or method groups (1: one table)
+PARALLEL_BY=${PARALLEL_BY:-}  # tasks | methods (default: tasks under single_task, methods under multi_task)
 COST_SCALE=${COST_SCALE:-$( [ "$PARALLEL" -gt 1 ] && echo 1.5 || echo 1)}  # their planning cost factor
 OUT=${OUT:-/tmp/gpu_out}
 if [ -z "${NAME:-}" ]; then
@@ -180,28 +182,40 @@ args=(--protocol "$PROTOCOL" --preset "$PRESET" --name "$NAME" --methods "$METHO
 [ -n "$STEPS" ] && args+=(--steps "$STEPS")
 for kv in $POLICY_SET; do args+=(--set "$kv"); done
 if [ -n "$METHODS" ] && [ "$(left)" -gt 60 ] && [ "$PARALLEL" -gt 1 ]; then
-  # PARALLEL tables side by side on the one device, over disjoint task groups (round robin) of the same units
-  # folder; each plans at COST_SCALE times the units' timed costs, since they share the GPU (and its memory)
-  mapfile -t GROUPS_ < <(python3 - "$TASKS" "$PROTOCOL" "$PARALLEL" <<'EOF2'
+  # PARALLEL tables side by side on the one device over disjoint groups (round robin) of the tasks or of the methods
+  # (PARALLEL_BY; a multi-task policy spans every task, so that protocol splits methods), one units folder; each
+  # plans at COST_SCALE times the units' timed costs, since they share the GPU (and its memory)
+  mapfile -t GROUPS_ < <(python3 - "$TASKS" "$PROTOCOL" "$PARALLEL" "$METHODS" "$PARALLEL_BY" <<'EOF2'
 import sys
-from experiments.table import ABLATION_TASKS, PAPER_TASKS
-tasks = [t for t in sys.argv[1].split(",") if t] or list(PAPER_TASKS if sys.argv[2] == "single_task" else ABLATION_TASKS)
-p = min(int(sys.argv[3]), len(tasks))
-print("\n".join(",".join(tasks[i::p]) for i in range(p)))
+from experiments.table import ABLATION_TASKS, METHODS, PAPER_TASKS
+tasks, protocol, p, methods, by = sys.argv[1:6]
+tasks = [t for t in tasks.split(",") if t] or list(PAPER_TASKS if protocol == "single_task" else ABLATION_TASKS)
+methods = list(METHODS) if methods == "all" else methods.split(",")
+by = by or ("tasks" if protocol == "single_task" else "methods")
+if by not in ("tasks", "methods") or (by == "tasks" and protocol != "single_task"):
+    sys.exit(f"PARALLEL_BY={by}: tasks (single_task only) or methods")
+items = tasks if by == "tasks" else methods
+p = min(int(p), len(items))
+print("--" + by)
+print("\n".join(",".join(items[i::p]) for i in range(p)))
 EOF2
 )
-  base=()  # the table's arguments without --tasks
+  FLAG=${GROUPS_[0]:-}; GROUPS_=("${GROUPS_[@]:1}")
+  case "$FLAG" in --tasks|--methods) ;; *) note "PARALLEL: no valid split (see above); one table"; FLAG= ;; esac
+fi
+if [ -n "${FLAG:-}" ]; then
+  base=()  # the table's arguments without the split flag
   skip=0
   for a in "${args[@]}"; do
     if [ "$skip" = 1 ]; then skip=0; continue; fi
-    if [ "$a" = --tasks ]; then skip=1; continue; fi
+    if [ "$a" = "$FLAG" ]; then skip=1; continue; fi
     base+=("$a")
   done
   frac=$(python3 -c "print(f'{0.9 / ${#GROUPS_[@]}:.2f}')")
   pids=(); i=0
   b=$(( $(left) - 40 ))
   for g in "${GROUPS_[@]}"; do
-    XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout "$(tmo 25)" python3 -m experiments.table "${base[@]}" --tasks "$g" \
+    XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout "$(tmo 25)" python3 -m experiments.table "${base[@]}" "$FLAG" "$g" \
         --budget-s "$b" --cost-scale "$COST_SCALE" > "$LOG/table_$i.txt" 2>&1 &
     pids+=($!); i=$((i + 1))
   done
