@@ -40,7 +40,8 @@
 # PARALLEL_BY=methods (the multi-task protocol's only split), sharing one units folder, each with
 # 0.9/N of its memory, planning every unit at COST_SCALE times its timed cost: 1.5 when PARALLEL > 1; not yet run on a GPU;
 # on CPU, PRESET=tiny TASKS=meat_on_grill,phone_on_base METHODS=peract STEPS=20 EPISODES=4 VAL_EPISODES=4
-# MAX_KEYFRAMES=2 PARALLEL=2: both tables complete in 72 and 87 s, and the one report and state.tar hold both tasks).
+# MAX_KEYFRAMES=2 PARALLEL=2: both tables complete in 72 and 87 s, and the one report and state.tar hold both tasks;
+# TASKS=meat_on_grill METHODS=peract,gnfactor PARALLEL_BY=methods: 56 and 79 s, one report of both methods).
 # Checked end to end on CPU (2 cores), three calls each on a fresh copy of the tree with the last call's state.tar:
 # PRESET=tiny TASKS=meat_on_grill METHODS=peract,gem3d STEPS=20 EPISODES=4 VAL_EPISODES=4 MAX_KEYFRAMES=2, then
 # 1) SEEDS=0 BUDGET=580 PRETRAIN_ARGS="--train.steps 10": teacher, 2 policies, 10 evaluations, complete in 330 s;
