@@ -238,55 +238,8 @@ grep -E '^TABLE|not run yet' "$LOG/table.txt" "$LOG/table_report.txt" 2>/dev/nul
 
 if [ -n "$TPID" ]; then wait "$TPID"; note "background teachers done"; fi
 
-# ---- carry out: one tar of <= 15.5 MiB, in priority order
-python3 - "$NAME" "$PRESET" "$OUT/state.tar" <<'EOF' 2>&1 | tee -a "$TL"
-import glob, json, os, sys, tarfile
-name, preset, out = sys.argv[1:4]
-LIMIT = int(15.5 * 2**20)
-root = os.path.join("runs", name)
-try:
-    remaining = " ".join(json.load(open(os.path.join("results", name + ".json")))["remaining"])
-except (OSError, ValueError, KeyError):
-    remaining = ""
-teachers = [d for d in (f"runs/pretrain_{preset}", f"runs/pretrain_{preset}_manigaussian") if os.path.isdir(d)]
-groups = [  # (what, paths): added whole or not at all
-    ("units and results", [os.path.join(root, "units")] + glob.glob(os.path.join("results", name + ".*"))),
-]
-for d in teachers:
-    groups.append((f"teacher {d}", [p for p in [os.path.join(d, f) for f in ("config.json", "eval.json", "metrics.jsonl")]
-                                    + [os.path.join(d, "export")] if os.path.exists(p)]))
-pol = sorted(glob.glob(os.path.join(root, "policies", "*")))
-groups.append(("policy configs and curves", [os.path.join(p, f) for p in pol for f in
-                                             ("config.json", "tokenizer.json", "teacher.json", "metrics.jsonl")
-                                             if os.path.exists(os.path.join(p, f))]))
-for p in pol:
-    if os.path.basename(p) + "__" in remaining and os.path.isdir(os.path.join(p, "ckpt")):
-        groups.append((f"checkpoints of {p} (evaluations unfinished)", [os.path.join(p, "ckpt")]))
-for d in teachers:
-    if not os.path.exists(os.path.join(d, "export", "params.npz")) and os.path.isdir(os.path.join(d, "ckpt")):
-        steps = sorted(glob.glob(os.path.join(d, "ckpt", "[0-9]*")), key=lambda s: int(os.path.basename(s)))
-        if steps:
-            groups.append((f"latest checkpoint of {d} (no export yet)", [steps[-1]]))
-
-def size(p):
-    if os.path.isfile(p):
-        return os.path.getsize(p)
-    return sum(os.path.getsize(os.path.join(a, f)) for a, _, fs in os.walk(p) for f in fs)
-
-total, kept = 0, []
-for what, paths in groups:
-    s = sum(size(p) for p in paths)
-    if total + s + 10240 * (len(paths) + 8) > LIMIT:
-        print(f"state.tar: left out {what} ({s / 2**20:.1f} MiB)")
-        continue
-    total += s
-    kept += paths
-    print(f"state.tar: {what} ({s / 2**20:.2f} MiB)")
-with tarfile.open(out, "w") as tar:
-    for p in kept:
-        tar.add(p)
-print(f"state.tar: {os.path.getsize(out) / 2**20:.2f} MiB")
-EOF
+# ---- carry out: one tar of <= 15.5 MiB, in priority order (experiments/table_state.py says what goes in)
+python3 -m experiments.table_state pack --name "$NAME" --preset "$PRESET" --out "$OUT/state.tar" 2>&1 | tee -a "$TL"
 cp -f results/"$NAME".* "$OUT/" 2>/dev/null
 note "done"
 tar -czf "$OUT/logs.tar.gz" -C "$OUT" logs && rm -rf "$LOG"
