@@ -337,7 +337,8 @@ def test_rerun_after_kill_skips_finished_units(first_run, tiny, tmp_path, monkey
             text = open(p).read()
             open(p, "w").write(text[: len(text) // 2])  # a torn file (atomic writes never leave one; be safe anyway)
     # a budget too short for the next unit: stops before it, the partial outputs are valid and say what is missing
-    rc, _, ev = _run(_args(tiny, root, out) + ["--budget-s", "1"], monkeypatch)
+    # (1 ms: on a fast CPU one of these 4-episode evaluations takes less than a second)
+    rc, _, ev = _run(_args(tiny, root, out) + ["--budget-s", "0.001"], monkeypatch)
     assert rc == 3 and not ev.calls
     rows, summ, md = _read(out)
     assert {x["shift"] for x in rows if x["split"] == "report"} == {"none"}
