@@ -148,6 +148,12 @@ def run_episodes(env, agent, *, task: str, instruction_of, num_episodes: int, sh
     distance shift to every episode's camera (``envs.viewshift``)."""
     check_arguments(num_episodes=num_episodes, height=height, width=width, max_keyframes=max_keyframes,
                     batch_size=batch_size, seed=seed, shift=shift, elevation_deg=elevation_deg, distance_m=distance_m)
+    # The proprio's time feature is computed by the env here (WorldConfig.episode_length) and by the data pipeline in
+    # training (PolicyDataConfig.episode_length): a policy trained with another length would see other times.
+    trained_L = getattr(getattr(getattr(agent, "run", None), "data", None), "episode_length", None)
+    if trained_L is not None and int(trained_L) != int(env.config.episode_length):
+        raise ConfigError("data.episode_length", trained_L, f"is the policy's training value; the env computes the "
+                          f"proprio's time with episode_length {env.config.episode_length}: they must be equal")
     reset = rollout.compiled(env, "reset")
     execute = rollout.compiled(env, "execute")
     success = rollout.compiled(env, "success")

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+
 import numpy as np
 import pytest
 
 import envs
 from envs import cameras, workspace
 from gem3d_jax import evaluation
+from gem3d_jax.errors import ConfigError
 from gem3d_jax.policy.agent import Agent, MixedAgent, OracleAgent, RandomAgent
 
 from conftest import POLICY_TASK
@@ -104,6 +108,11 @@ def test_policy_evaluation_is_deterministic(tiny):
     b = evaluation.run_episodes(env, agent, **kw)
     assert np.array_equal(a.actions, b.actions) and np.array_equal(a.successes, b.successes)
     assert np.array_equal(a.azimuths, b.azimuths) and np.all(np.abs(a.azimuths) <= 30)
+    # a policy trained with another episode length (the proprio's time) is refused before anything runs
+    other = copy.copy(agent)
+    other.run = dataclasses.replace(agent.run, data=dataclasses.replace(agent.run.data, episode_length=8))
+    with pytest.raises(ConfigError, match="episode_length"):
+        evaluation.run_episodes(env, other, **kw)
 
 
 def test_mixed_agent_takes_the_named_parts_from_the_oracle(tiny):

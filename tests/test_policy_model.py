@@ -18,7 +18,7 @@ from flax import nnx
 
 from gem3d_jax import geometry as geo
 from gem3d_jax.policy import agent_core, distill, labels as lab, language, train_step as ts_mod
-from gem3d_jax.policy.encoder import ObservationEncoder, VoxelEncoder
+from gem3d_jax.policy.encoder import ObservationEncoder, VoxelEncoder, proprio_features
 from gem3d_jax.policy.heads import ActionMLP, TranslationHead, spatial_softmax_3d
 from gem3d_jax.policy.model import PolicyConfig, PolicyModel
 from gem3d_jax.policy.perceiver import PerceiverIO, fan_in_uniform
@@ -549,3 +549,25 @@ def test_voxel_distillation_reaches_the_local_head(cfg, batch, teacher):
         if w == 0.0:
             base = float(total_w)
     assert float(total_w) == base
+
+
+def test_time_features_separate_consecutive_keyframes(cfg):
+    """``time_features`` n: the proprio gains sin / cos of pi 2^j t, so keyframes k and k + 1 (0.083 apart in PerAct's
+    t) lie far apart in the new pairs; n = 0 is PerAct's proprio unchanged; the encoder and the FiLM vector widen."""
+    from gem3d_jax.policy.data import time_feature
+
+    p = np.zeros((2, 4), np.float32)
+    p[:, -1] = time_feature(np.array([0, 1]), 25)
+    np.testing.assert_array_equal(np.asarray(proprio_features(jnp.asarray(p), 0)), p)
+    f = np.asarray(proprio_features(jnp.asarray(p), 4))
+    assert f.shape == (2, 12)
+    np.testing.assert_array_equal(f[:, :4], p)
+    np.testing.assert_allclose(f[:, 4:8], np.sin(np.pi * 2.0 ** np.arange(4) * p[:, -1:]), atol=1e-6)
+    np.testing.assert_allclose(f[:, 8:], np.cos(np.pi * 2.0 ** np.arange(4) * p[:, -1:]), atol=1e-6)
+    assert abs(p[1, -1] - p[0, -1]) < 0.1 and np.abs(f[1] - f[0]).max() > 0.8
+    tcfg = dataclasses.replace(cfg, time_features=3, lang_film=True, film_proprio=True, trans_tokens=False)
+    model = PolicyModel(tcfg, rngs=nnx.Rngs(0))
+    assert model.encoder.proprio.in_features == cfg.proprio_dim + 6
+    assert model.trans_head.film.in_features == cfg.token_dim + cfg.proprio_dim + 6
+    with pytest.raises(ValueError, match="time_features"):
+        dataclasses.replace(cfg, time_features=-1)

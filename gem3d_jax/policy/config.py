@@ -95,6 +95,9 @@ class PolicyConfig:
                                      # reaches the translation only through d0's 1x1 conv (heads.py says why)
     film_proprio: bool = False       # FiLM's conditioning vector is [pooled instruction, proprio] (ours; needs
                                      # lang_film): the local head's only cue for the keyframe's stage
+    time_features: int = 0           # sin/cos pairs of pi 2^j t (j < n) appended to the proprio's time t (ours;
+                                     # PerAct: 0, t alone): consecutive keyframes differ by 2 / 24 in t, and the
+                                     # pre-grasp and the grasp, which share their xy, differ in nothing else
     rot_res_deg: int = 5             # PerAct/paper: 5 degrees -> 72 bins per axis
     spatial_softmax_temp: float = 0.01  # PerAct SpatialSoftmax3D temperature
     head_norm: str = "none"          # the action MLP's input features: 'none' (PerAct) | 'layer' | 'running' (heads.py)
@@ -165,7 +168,7 @@ class PolicyConfig:
         latent_heads=count(), latent_dim_head=count(), cross_heads=count(), cross_dim_head=count(), ffn_mult=count(),
         input_dropout=FRACTION, attn_dropout=FRACTION, action_head=one_of("discrete", "l2"), final_dim=count(),
         head_hidden=count(), upsample=one_of("peract", "transpose", "conv_transpose"), token_convs=count(0, 16),
-        lang_film=FLAG, trans_context=count(0, 6), trans_tokens=FLAG, film_proprio=FLAG, rot_res_deg=ROT_RES,
+        lang_film=FLAG, trans_context=count(0, 6), trans_tokens=FLAG, film_proprio=FLAG, time_features=count(0, 8), rot_res_deg=ROT_RES,
         spatial_softmax_temp=number(0.0, lo_open=True), head_norm=one_of(*FEATURE_NORMS), token_norm=FLAG,
         pos_init_std=number(0.0), pos_encoding=one_of("learned", "fourier"), decoder_residual=FLAG, local_head=FLAG,
         trans_weight=WEIGHT, rot_weight=WEIGHT, grip_weight=WEIGHT, coll_weight=WEIGHT,

@@ -9,7 +9,8 @@ Fresh encoder (``VoxelEncoder``), per scene:
 Pretrain-finetune encoder (``ExtractorEncoder``): the pretrained ``Extractor3D`` itself, trained end to end:
   F (D, D, D, 128) -> patchify_mean to (G, G, G, 128) -> Linear to C_v = tokens; d0 = Conv 1x1 (128 -> C_v)(F).
 
-Sequence (``ObservationEncoder``): proprio (4,) -> Dense(4 -> C_v) + leaky ReLU, tiled over the G^3 tokens and
+Sequence (``ObservationEncoder``): proprio (4,) [+ 2 n Fourier features of its time, ``proprio_features``]
+-> Dense(4 [+ 2 n] -> C_v) + leaky ReLU, tiled over the G^3 tokens and
 concatenated (token width C = 2 C_v, PerAct's ``input_dim_before_seq``); L language tokens are prepended and a
 learned positional encoding (L + G^3, C) is added to the whole sequence (PerAct's ``lang_fusion_type='seq'``).
 
@@ -27,7 +28,7 @@ from gem3d_jax import geometry as geo
 from gem3d_jax.nn.layers import PatchConv3D
 from gem3d_jax.policy.perceiver import fan_in_uniform
 
-__all__ = ["LRELU_SLOPE", "lrelu", "voxelize_batch", "VoxelEncoder", "ExtractorEncoder", "ObservationEncoder",
+__all__ = ["LRELU_SLOPE", "lrelu", "voxelize_batch", "VoxelEncoder", "ExtractorEncoder", "ObservationEncoder", "proprio_features",
            "patchify_mean_batch"]
 
 LRELU_SLOPE = 0.02
@@ -109,6 +110,18 @@ class ExtractorEncoder(nnx.Module):
 FOURIER_FREQS = 4
 
 
+def proprio_features(proprio: jax.Array, time_features: int) -> jax.Array:
+    """proprio (B, 4) = [gripper_open, finger_l, finger_r, t] -> (B, 4 + 2 n): with n = ``time_features`` > 0, sin and
+    cos of pi 2^j t for j < n follow (PolicyConfig.time_features). With PerAct's t = (1 - k / 24) * 2 - 1, keyframe
+    k and k + 1 differ by 0.083 in t but by 2^j * 0.26 rad in the j-th pair (n = 4: up to 2.1 rad)."""
+    proprio = proprio.astype(jnp.float32)
+    if time_features <= 0:
+        return proprio
+    f = jnp.pi * (2.0 ** jnp.arange(time_features, dtype=jnp.float32))
+    a = proprio[..., -1:] * f
+    return jnp.concatenate([proprio, jnp.sin(a), jnp.cos(a)], axis=-1)
+
+
 def token_fourier_features(grid: int, num_freqs: int = FOURIER_FREQS) -> jax.Array:
     """(G^3, 3 * 2 * num_freqs) sin / cos of pi 2^k u for the token centres u in [-1, 1]^3 (C-order over x, y, z)."""
     c = (jnp.arange(grid, dtype=jnp.float32) + 0.5) / grid * 2.0 - 1.0
@@ -129,12 +142,14 @@ class ObservationEncoder(nnx.Module):
 
     def __init__(self, volume_encoder: nnx.Module, language: nnx.Module, *, grid: int, voxel_dim: int,
                  proprio_dim: int, lang_len: int, pos_init_std: float = 1.0, pos_encoding: str = "learned",
-                 dtype=jnp.float32, rngs: nnx.Rngs):
+                 time_features: int = 0, dtype=jnp.float32, rngs: nnx.Rngs):
         self.volume = volume_encoder
         self.language = language
         self.grid, self.lang_len = int(grid), int(lang_len)
         token_dim = 2 * voxel_dim
-        self.proprio = nnx.Linear(proprio_dim, voxel_dim, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        self.time_features = int(time_features)
+        self.proprio = nnx.Linear(proprio_dim + 2 * self.time_features, voxel_dim, dtype=dtype,
+                                  kernel_init=fan_in_uniform, rngs=rngs)
         # PerAct: learnable positional encoding over the whole sequence, ~N(0, 1) (pos_init_std = 1).
         self.pos = nnx.Param(pos_init_std * jax.random.normal(rngs.params(), (self.lang_len + self.grid ** 3, token_dim)))
         # pos_encoding 'fourier' (ours): the grid tokens also get a learned linear map of fixed Fourier features of
@@ -147,7 +162,7 @@ class ObservationEncoder(nnx.Module):
         d0, grid = self.volume(rgb, points, valid)
         b = grid.shape[0]
         g = grid.reshape(b, -1, grid.shape[-1])  # (B, T, C_v), token order = C-order over (x, y, z)
-        p = lrelu(self.proprio(proprio.astype(jnp.float32)))  # (B, C_v)
+        p = lrelu(self.proprio(proprio_features(proprio, self.time_features)))  # (B, C_v)
         x_t = jnp.concatenate([g, jnp.broadcast_to(p[:, None, :].astype(g.dtype), g.shape)], axis=-1)
         lang, lmask = self.language(lang_ids, lang_mask)
         pos = self.pos[...]

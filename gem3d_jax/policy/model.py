@@ -19,7 +19,7 @@ import numpy as np
 from flax import nnx, struct
 
 from gem3d_jax.policy.config import PolicyConfig
-from gem3d_jax.policy.encoder import ExtractorEncoder, ObservationEncoder, VoxelEncoder
+from gem3d_jax.policy.encoder import ExtractorEncoder, ObservationEncoder, VoxelEncoder, proprio_features
 from gem3d_jax.policy.heads import L2_DIM, ActionMLP, TranslationHead, pooled_features
 from gem3d_jax.policy.language import LearnedLanguageEncoder, PrecomputedTextFeatures, TextFeatureTable
 from gem3d_jax.policy.perceiver import PerceiverIO, fan_in_uniform
@@ -90,7 +90,8 @@ class PolicyModel(nnx.Module):
             language = LearnedLanguageEncoder(cfg.vocab_size, cfg.max_lang_len, C, rngs=rngs)
         self.encoder = ObservationEncoder(volume, language, grid=cfg.grid, voxel_dim=Cv, proprio_dim=cfg.proprio_dim,
                                           lang_len=cfg.max_lang_len, pos_init_std=cfg.pos_init_std,
-                                          pos_encoding=cfg.pos_encoding, dtype=dt, rngs=rngs)
+                                          pos_encoding=cfg.pos_encoding, time_features=cfg.time_features,
+                                          dtype=dt, rngs=rngs)
         self.perceiver = PerceiverIO(C, cfg.num_latents, cfg.latent_dim, cfg.depth, cfg.latent_heads,
                                      cfg.latent_dim_head, cfg.cross_heads, cfg.cross_dim_head, cfg.ffn_mult,
                                      cfg.input_dropout, cfg.attn_dropout, decoder_residual=cfg.decoder_residual,
@@ -137,7 +138,8 @@ class PolicyModel(nnx.Module):
             if cfg.lang_film:
                 film = enc["lang"]
                 if cfg.film_proprio:
-                    film = jnp.concatenate([film.astype(jnp.float32), proprio.astype(jnp.float32)], axis=-1)
+                    film = jnp.concatenate([film.astype(jnp.float32), proprio_features(proprio, cfg.time_features)],
+                                           axis=-1)
             trans, u = self.trans_head(x_grid, d0, film)
             if self.voxel_proj is not None:
                 z_vox = self.voxel_proj(u.astype(jnp.float32))
@@ -161,7 +163,8 @@ class PolicyModel(nnx.Module):
     @staticmethod
     def _film_dim(cfg: PolicyConfig) -> int:
         """Width of the translation head's FiLM vector: the pooled instruction (C) [+ proprio]; 0 without FiLM."""
-        return (cfg.token_dim + (cfg.proprio_dim if cfg.film_proprio else 0)) if cfg.lang_film else 0
+        proprio = cfg.proprio_dim + 2 * cfg.time_features
+        return (cfg.token_dim + (proprio if cfg.film_proprio else 0)) if cfg.lang_film else 0
 
     def _local_features(self, trans, trans_idx, x_t, x_next, u) -> jax.Array:
         """[x_t token, x_{t+1} token, u voxel] at the translation target -> (B, 2 C + C_v) float32. The target is
