@@ -38,7 +38,10 @@
 # (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared), GUESS_S (cost assumed for a unit never timed, 240), GUESS_EVAL_S (the same for an evaluation, 40), COMMIT,
 # PARALLEL (1; N: N tables side by side on the one GPU over disjoint groups of the tasks, or of the methods with
 # PARALLEL_BY=methods (the multi-task protocol's only split), sharing one units folder, each with
-# 0.9/N of its memory, planning every unit at COST_SCALE times its timed cost: 1.5 when PARALLEL > 1; not yet run on a GPU;
+# 0.9/N of its memory, planning every unit at COST_SCALE times its timed cost: 1.5 when PARALLEL > 1. First GPU call
+# (H200, 2026-12-24, TASKS=turn_tap METHODS=gem3d,peract PARALLEL=2 PARALLEL_BY=methods BUDGET=480): the PerAct table
+# retrained its policy and evaluated it in 296 s; the GEM3D table priced its policy at 1.5 x 281 = 421 s against 432 s
+# left and started nothing, so no side-by-side timing yet: give such a call BUDGET=560, or COST_SCALE=1.2;
 # on CPU, PRESET=tiny TASKS=meat_on_grill,phone_on_base METHODS=peract STEPS=20 EPISODES=4 VAL_EPISODES=4
 # MAX_KEYFRAMES=2 PARALLEL=2: both tables complete in 72 and 87 s, and the one report and state.tar hold both tasks;
 # TASKS=meat_on_grill METHODS=peract,gnfactor PARALLEL_BY=methods: 56 and 79 s, one report of both methods).
