@@ -414,6 +414,9 @@ def _check_averages(summ, md):
     n_checked = 0
     for m in summ["methods"]:
         av = summ["average"][m]
+        if not av["tasks"]:  # a partial table (a CPU run still going): this method has no finished cell yet
+            assert all(parsed[(m, table.SHIFT_NAMES[sh])][1] is None for sh in summ["shifts"]), (m, parsed)
+            continue
         for sh in summ["shifts"]:
             cells = [summ["cells"][m][t][sh]["mean"] for t in av["tasks"]]
             assert av[sh] == pytest.approx(sum(cells) / len(cells), abs=1e-9)
