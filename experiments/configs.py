@@ -158,25 +158,33 @@ def pretrain_preset(name: str) -> PretrainRun:
 
 def policy_preset(name: str) -> PolicyRun:
     if name == "tiny":
-        # lr above the paper's 1e-4: the smoke preset must fit its few demonstrations in 300 CPU steps.
-        # No SE(3) augmentation: with 6 demonstrations and 600 samples, learning yaw/shift invariance is out of
+        # The smoke preset: it must fit its few demonstrations, and act on their layouts, in minutes on a CPU.
+        # No SE(3) augmentation: with 6 demonstrations and 1,200 samples, learning yaw/shift invariance is out of
         # reach and the heads stay at their prior (1% of training keyframes within 1 voxel, measured); without
         # it they fit their training keyframes, which is what the CPU preset checks. default/paper augment.
-        # lr 3e-3 with a cosine schedule and the learning study's options (see the small preset below): 600 steps
-        # fit 49% of the training keyframes within 1 voxel and +-1 bin, against 27% with PerAct's settings and a
-        # constant 1e-3 (seed 0, results/policy_learning.md).
+        # The learning study's options (results/policy_learning.md; each is off in PerAct / the paper): a cosine lr
+        # of 1e-2 with 5% warm-up, labels smoothed by half a voxel / half a bin, Adam's b2 0.99, the translation's
+        # loss weighted 4x, four sin/cos pairs of the keyframe time (the pre-grasp and the grasp differ in nothing
+        # else), a positional encoding at std 0.02, running standardisation of the heads' features, Perceiver IO's
+        # decoder query residual, a 32-wide last layer of the rotation MLP (PerAct shares final_dim, here 8,
+        # with the translation volume: 220 logits from 8 units), and FiLM of the translation head's full-resolution
+        # input by the instruction and the proprio (a direct path for the keyframe's stage to the per-voxel logits;
+        # the token grid stays, trans_tokens on). 600 steps, meat_on_grill, GEM3D from the tiny
+        # teacher, seeds 0-2 (2026-12-24): see results/policy_learning.md "Adopted in the tiny preset"; the policy
+        # then succeeds on all or all but one of its 6 training layouts and on ~20% of new ones (before: 0 of 6).
         # max_lang_len 16: the presets tokenize every registered instruction (the longest has 14 words)
-        pol = policy_model("test", D=TINY_D, patch=4, max_lang_len=16, total_steps=300, voxel_dim=8, final_dim=8,
-                           teacher_dim=16,
-                           upsample="transpose", lr=3e-3, augment=False, lr_schedule="cosine", warmup_frac=0.05,
-                           trans_label_sigma=1.0, rot_label_sigma=1.0, pos_init_std=0.02, head_norm="running",
-                           decoder_residual=True)
+        pol = policy_model("test", D=TINY_D, patch=4, max_lang_len=16, total_steps=600, voxel_dim=8, final_dim=8,
+                           teacher_dim=16, action_final_dim=32, lang_film=True, film_proprio=True,
+                           upsample="transpose", lr=1e-2, augment=False, lr_schedule="cosine", warmup_frac=0.05,
+                           trans_label_sigma=0.5, rot_label_sigma=0.5, b2=0.99, trans_weight=4.0, time_features=4,
+                           pos_init_std=0.02, head_norm="running", decoder_residual=True)
         return PolicyRun(
             preset="tiny", workdir="runs/policy_tiny", policy=pol,
             data=PolicyDataConfig(root="runs/data_tiny/front", max_episodes=6),
             collect=CollectConfig(episodes=6, height=32, width=32, batch_size=4),  # batch 4: see pretrain tiny
-            train=PolicyTrainConfig(steps=300, batch_size=2, log_every=20),
-            eval=EvalConfig(episodes=4, max_keyframes=10, shifts=("none",), batch_size=4),
+            train=PolicyTrainConfig(steps=600, batch_size=2, log_every=20),
+            # 10 new layouts (env seed 1000, disjoint from the demonstrations' seed 0), one batch
+            eval=EvalConfig(episodes=10, max_keyframes=10, shifts=("none",), batch_size=10),
         )
     if name == "small":
         # The first preset meant to act: 20 demonstrations at 64x64, SE(3) augmentation on, D = 32 (2 cm voxels,
@@ -220,9 +228,12 @@ def policy_preset(name: str) -> PolicyRun:
         # ~1 h): 52% on new layouts at the train view, 48% under the moderate shift, 24% under the large one (50
         # episodes each). The small teacher it distils from pretrains in about an hour on 2 cores, once.
         small = policy_preset("small")
+        # (b2, trans_weight, time_features and action_final_dim stay at the values these runs trained with, not the
+        # tiny preset's later ones)
         pol = policy_preset("tiny").policy.replace(
             total_steps=6000, lr=3e-3, grad_clip_norm=10.0, trans_label_sigma=0.5, rot_label_sigma=0.5, augment=True,
-            trans_tokens=False, lang_film=True, film_proprio=True, trans_context=3, distill_voxels=1.0)
+            trans_tokens=False, lang_film=True, film_proprio=True, trans_context=3, distill_voxels=1.0,
+            b2=PolicyConfig.b2, trans_weight=PolicyConfig.trans_weight, time_features=0, action_final_dim=0)
         return PolicyRun(
             preset="tiny20", workdir="runs/policy_tiny20", policy=pol, data=small.data, collect=small.collect,
             train=PolicyTrainConfig(steps=6000, batch_size=2, log_every=50, save_fractions=(0.2, 0.4, 0.6, 0.8, 1.0)),

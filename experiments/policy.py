@@ -1,6 +1,6 @@
 """Train a GEM3D policy (PerceiverIO latent dynamics + multi-step distillation) from demonstrations, then evaluate.
 
-    python -m experiments.policy --task meat_on_grill                    # tiny preset: CPU, ~2 minutes
+    python -m experiments.policy --task meat_on_grill                    # tiny preset: CPU, ~2.5 minutes
     python -m experiments.policy --tasks phone_on_base,meat_on_grill,turn_tap --preset default
     python -m experiments.policy --task turn_tap --policy.distill none    # PerAct-style baseline
     python -m experiments.policy --task turn_tap --teacher runs/pretrain_default --train.steps 5000
@@ -104,8 +104,9 @@ def main(argv=None) -> int:
                                         max_keyframes=run.eval.max_keyframes, batch_size=run.eval.batch_size,
                                         seed=run.eval.seed, strip=os.path.join(run.workdir, f"eval_{task}_{shift}.png"))
                 rows.append(r)
-                print(f"eval {task} shift={shift}: success {r['success']:.2f} "
-                      f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}] over {r['episodes']} episodes", flush=True)
+                print(f"eval {task} shift={shift}: success {r['success']:.2f} (95% interval "
+                      f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}]) over {r['episodes']} episodes on new layouts "
+                      f"(env seed {run.eval.seed}; the demonstrations' is {run.collect.seed})", flush=True)
         write_json_atomic(os.path.join(run.workdir, "eval.json"), rows)
         if run.preset == "tiny":
             print(TINY_NOTE, flush=True)
@@ -114,8 +115,9 @@ def main(argv=None) -> int:
 
 # What a user of the default preset should know about the success it just printed (issue: the entry point a newcomer
 # runs); the figures are in results/policy_learning.md.
-TINY_NOTE = ("note: the tiny preset checks the pipeline in minutes (6 demonstrations at 32x32, 300 steps); it does "
-             "not act on new layouts. Policies that do: --preset tiny20 on a CPU (~1 h; 52% at the train view for "
+TINY_NOTE = ("note: the tiny preset checks the pipeline in minutes (6 demonstrations at 32x32, 600 steps): it "
+             "reproduces its demonstrations (all 6 of their layouts, seeds 0-2) but succeeds on only ~20% of new "
+             "layouts. Policies that generalise: --preset tiny20 on a CPU (~1 h; 52% at the train view for "
              "PerAct on meat_on_grill) or --preset small on one GPU (minutes; 92%).")
 
 

@@ -33,7 +33,7 @@ TIMEOUT_S = 900
 
 def _launch(case: str, out: str, devices: int) -> subprocess.Popen:
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)  # the script sets the device count itself
+    # XLA_FLAGS pass through (conftest's fast compile level); the script replaces only the device count
     env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
     log = open(os.path.join(out, f"{case}.log"), "w")
     return subprocess.Popen([sys.executable, SCRIPT, case, out, "--devices", str(devices)], cwd=ROOT, env=env,

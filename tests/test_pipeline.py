@@ -77,23 +77,34 @@ def test_training_fit_reports_fractions(fit):
 
 
 def test_policy_learned_beyond_its_label_prior(fit):
-    """What CI's 300 steps do reach (measured 2026-12-17 with the learning study's options, results/policy_learning.md:
-    translation 41%, rotation 64% against a prior of 34%, gripper 80%, both 26%; before them 12-15% both and the
-    rotation and gripper heads at their prior): the heads read the scene, not only the label frequencies."""
+    """The heads read the scene, not only the label frequencies (the rotation prior is ~25-34%; with the options of
+    2026-12-17 CI's 300 steps gave translation 41%, rotation 64%, gripper 80%)."""
     r = fit
-    assert r["rot"] >= r["prior_rot"] + 0.15, r
-    assert r["grip"] >= 0.65 and r["trans"] >= 0.25, r
+    assert r["rot"] >= r["prior_rot"] + 0.3, r
+    assert r["grip"] >= 0.8 and r["trans"] >= 0.6, r
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "not met by the tiny CPU preset within CI's budget: after its 300 steps (batch 2) 26% of the 73 training "
-    "keyframes are within 1 voxel and +-1 rotation bin (measured 2026-12-17 with the options of "
-    "results/policy_learning.md; 12-15% before them); 600 steps give 48/32/30% on seeds 0-2, and lr 1e-2 with "
-    "half the label width 82/63/48% (2026-12-23), not adopted: at 300 steps it fits 12-45%"))
 def test_policy_learned_its_training_keyframes(fit):
-    """Translation argmax within 1 voxel and all rotation bins within +-1 on >= 80% of training keyframes."""
+    """The learning-speed criterion (results/policy_learning.md, "Adopted in the tiny preset"), strict: after the tiny
+    preset's 600 steps (batch 2) the translation argmax is within 1 voxel and every rotation bin within +-1 on
+    >= 70% of the 73 training keyframes; seeds 0-2 give >= 80% on this task on 2-core CPUs (the margin is for
+    another platform's float rounding)."""
     r = fit
-    assert r["both"] >= 0.8, f"only {r['both']:.2f} of {r['n']} training keyframes within 1 voxel / 1 bin: {r}"
+    assert r["both"] >= 0.7, f"only {r['both']:.2f} of {r['n']} training keyframes within 1 voxel / 1 bin: {r}"
+
+
+def test_policy_reproduces_its_demonstrations_in_closed_loop(tiny):
+    """The tiny policy, run in closed loop from its 6 demonstrations' initial layouts (env seed = the collection's,
+    episodes 0-5), succeeds on at least half of them: 6, 6 and 5 of 6 on seeds 0-2 (2026-12-24); the tiny preset
+    before the learning study's options succeeded on none. The evaluation batch is the CLI's (10; 4 rows padded),
+    so the compiled program is the one the fixture's evaluation used."""
+    from experiments import configs
+    from experiments.evaluate import evaluate_checkpoint
+
+    run = configs.policy_preset("tiny")
+    r = evaluate_checkpoint(tiny["policy"], POLICY_TASK, episodes=6, seed=run.collect.seed,
+                            max_keyframes=run.eval.max_keyframes, batch_size=run.eval.batch_size)
+    assert r["episodes"] == 6 and sum(r["successes"]) >= 3, r
 
 
 def test_policy_run_files_and_eval(tiny):
@@ -105,7 +116,9 @@ def test_policy_run_files_and_eval(tiny):
     T = ckpt_lib.read_config_dict(d)["train"]["steps"]
     assert steps == sorted({int(round(0.8 * T)), T}), steps  # the paper's 80% and final checkpoints
     ev = json.load(open(os.path.join(d, "eval.json")))
-    assert ev and 0.0 <= ev[0]["success"] <= 1.0 and ev[0]["episodes"] > 0
+    assert len(ev) == 1 and ev[0]["episodes"] == 10 and ev[0]["seed"] == 1000, ev  # new layouts
+    assert ev[0]["success"] == pytest.approx(np.mean(ev[0]["successes"]))
+    assert ev[0]["ci_low"] <= ev[0]["success"] <= ev[0]["ci_high"]
 
 
 def test_teacher_mismatch_is_refused(tiny, tmp_path):
@@ -164,6 +177,6 @@ def test_fit_cli_names_bad_steps(tiny, tmp_path, capsys):
     from experiments import fit as fit_cli
 
     assert fit_cli.main(["--checkpoint", tiny["policy"], "--steps", "7"]) == 2
-    assert re.search(r"--steps=\[7\]: must be saved steps: .* has checkpoints at \[240, 300\]", capsys.readouterr().err)
+    assert re.search(r"--steps=\[7\]: must be saved steps: .* has checkpoints at \[480, 600\]", capsys.readouterr().err)
     assert fit_cli.main(["--checkpoint", str(tmp_path)]) == 2
     assert "not a run directory (no config.json)" in capsys.readouterr().err

@@ -571,3 +571,17 @@ def test_time_features_separate_consecutive_keyframes(cfg):
     assert model.trans_head.film.in_features == cfg.token_dim + cfg.proprio_dim + 6
     with pytest.raises(ValueError, match="time_features"):
         dataclasses.replace(cfg, time_features=-1)
+
+
+def test_action_final_dim_widens_only_the_action_mlp(cfg):
+    """``action_final_dim`` > 0: the rotation / gripper / collision MLP's last hidden layer gets its own width; the
+    translation volume keeps ``final_dim``; 0 is PerAct's one shared width."""
+    base = PolicyModel(cfg, rngs=nnx.Rngs(0))
+    assert base.mlp.fc1.out_features == cfg.final_dim
+    wide = PolicyModel(dataclasses.replace(cfg, action_final_dim=3 * cfg.final_dim), rngs=nnx.Rngs(0))
+    assert wide.mlp.fc1.out_features == wide.mlp.out.in_features == 3 * cfg.final_dim
+    assert wide.mlp.out.out_features == 3 * cfg.rot_bins + 4
+    shapes = lambda m: jax.tree.map(jnp.shape, nnx.state(m.trans_head, nnx.Param))
+    assert shapes(wide) == shapes(base)  # the translation head is unchanged
+    with pytest.raises(ValueError, match="action_final_dim"):
+        dataclasses.replace(cfg, action_final_dim=-1)

@@ -82,6 +82,9 @@ class PolicyConfig:
     action_head: str = "discrete"    # 'discrete' (PerAct CE heads) | 'l2' (paper's formula)
     final_dim: int = 64              # PerAct final_dim 64
     head_hidden: int = 256           # PerAct dense0 width 256
+    action_final_dim: int = 0        # width of the rotation / gripper / collision MLP's last hidden layer (ours;
+                                     # 0: final_dim, as PerAct, which shares one width with the translation volume);
+                                     # 3 x 72 + 4 logits come out of it, a rank-8 map at the tiny final_dim 8
     upsample: str = "peract"         # 'peract' (conv k p, trilinear x p, conv k p) | 'transpose' (one ConvTranspose) |
                                      # 'conv_transpose' (conv k 3 on the token grid, then the ConvTranspose)
     token_convs: int = 0             # residual Conv3D k3 blocks on x_{t+1}'s token grid before the translation
@@ -167,7 +170,7 @@ class PolicyConfig:
         lang_encoder=one_of("learned", "precomputed"), num_latents=count(), latent_dim=count(), depth=count(0),
         latent_heads=count(), latent_dim_head=count(), cross_heads=count(), cross_dim_head=count(), ffn_mult=count(),
         input_dropout=FRACTION, attn_dropout=FRACTION, action_head=one_of("discrete", "l2"), final_dim=count(),
-        head_hidden=count(), upsample=one_of("peract", "transpose", "conv_transpose"), token_convs=count(0, 16),
+        action_final_dim=count(0), head_hidden=count(), upsample=one_of("peract", "transpose", "conv_transpose"), token_convs=count(0, 16),
         lang_film=FLAG, trans_context=count(0, 6), trans_tokens=FLAG, film_proprio=FLAG, time_features=count(0, 8), rot_res_deg=ROT_RES,
         spatial_softmax_temp=number(0.0, lo_open=True), head_norm=one_of(*FEATURE_NORMS), token_norm=FLAG,
         pos_init_std=number(0.0), pos_encoding=one_of("learned", "fourier"), decoder_residual=FLAG, local_head=FLAG,

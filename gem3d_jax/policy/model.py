@@ -102,11 +102,11 @@ class PolicyModel(nnx.Module):
                                               context=cfg.trans_context, tokens=cfg.trans_tokens, dtype=dt,
                                               rngs=rngs)
             feat = 4 * Cv + 4 * C + 4 * Cv + (2 * C + Cv if cfg.local_head else 0)
-            self.mlp = ActionMLP(feat, cfg.head_hidden, cfg.final_dim, 3 * cfg.rot_bins + 4,
+            self.mlp = ActionMLP(feat, cfg.head_hidden, cfg.action_final_dim or cfg.final_dim, 3 * cfg.rot_bins + 4,
                                  norm=cfg.head_norm, dtype=dt, rngs=rngs)
         else:
             self.trans_head = None
-            self.mlp = ActionMLP(4 * Cv + 4 * C, cfg.head_hidden, cfg.final_dim, L2_DIM, norm=cfg.head_norm, dtype=dt,
+            self.mlp = ActionMLP(4 * Cv + 4 * C, cfg.head_hidden, cfg.action_final_dim or cfg.final_dim, L2_DIM, norm=cfg.head_norm, dtype=dt,
                                  rngs=rngs)
         # One linear map C -> C_f for both x_t and x_{t+1} (paper: "a linear map"; sharing is our choice).
         self.distill_proj = (nnx.Linear(C, cfg.teacher_dim, kernel_init=fan_in_uniform, rngs=rngs)
