@@ -38,6 +38,10 @@ enable_compilation_cache()
 # split: the teacher pretrains on meat_off_grill (surround8), the policy learns meat_on_grill (front view only).
 PRETRAIN_TASK = "meat_off_grill"
 POLICY_TASK = "meat_on_grill"
+# The fixture's policy CLI evaluates on its 6 demonstrations' own layouts (env seed = the collection's, 0) instead of
+# the preset's 10 new layouts: the check that the tiny policy reproduces its demonstrations in closed loop
+# (tests/test_pipeline.py), at no extra cost.
+POLICY_EVAL_ARGS = ("--eval.seed", "0", "--eval.episodes", "6", "--eval.batch_size", "6")
 
 
 # One short module that needs the artefacts goes first: the worker that takes it builds them, while the other worker
@@ -139,6 +143,6 @@ def _build_tiny(root: str) -> dict:
     if not os.path.exists(os.path.join(paths["policy"], "eval.json")):
         policy.main([
             "--task", POLICY_TASK, "--workdir", paths["policy"], "--teacher", paths["teacher"],
-            "--data.root", paths["policy_data"],
+            "--data.root", paths["policy_data"], *POLICY_EVAL_ARGS,
         ])
     return paths

@@ -130,8 +130,10 @@ def test_env_scene_axis_sharded(results):
     assert r["env_success_rows"] == {"cpu:0": 2, "cpu:1": 2}
     assert sum(r["env_reset_collectives"].values()) == 0  # each device resets its own scenes
     # envs.rollout's shared compiled functions follow the placement of their inputs
-    assert r["env_compiled_rows"] == {"cpu:0": 2, "cpu:1": 2} and r["env_compiled_max_diff"] == 0.0
-    assert r["env_padded"] == [3, 4, 3] and r["env_padded_max_diff"] == 0.0
+    # (the 1- and 2-device programs are compiled separately: at the suite's fast XLA level, which the subprocess
+    # inherits, their float rounding may differ by an ulp; at XLA's default level they agreed exactly)
+    assert r["env_compiled_rows"] == {"cpu:0": 2, "cpu:1": 2} and r["env_compiled_max_diff"] <= TOL
+    assert r["env_padded"] == [3, 4, 3] and r["env_padded_max_diff"] <= TOL
     errs = r["indivisible_errors"]  # 3 scenes on 2 devices: a ValueError naming the leaf and the counts
     assert "['x'] has 3 rows, not divisible by 2 devices" in errs["put_batch"]
     assert "(3,)" in errs["scene_parallel"] and "2 devices" in errs["scene_parallel"]

@@ -15,7 +15,7 @@ from envs import episodes, tasks
 from gem3d_jax import checkpoint as ckpt_lib
 from gem3d_jax.train_utils import read_metrics
 
-from conftest import POLICY_TASK, PRETRAIN_TASK
+from conftest import POLICY_EVAL_ARGS, POLICY_TASK, PRETRAIN_TASK
 
 
 def test_collection_wrote_valid_episodes(tiny):
@@ -94,17 +94,12 @@ def test_policy_learned_its_training_keyframes(fit):
 
 
 def test_policy_reproduces_its_demonstrations_in_closed_loop(tiny):
-    """The tiny policy, run in closed loop from its 6 demonstrations' initial layouts (env seed = the collection's,
-    episodes 0-5), succeeds on at least half of them: 6, 6 and 5 of 6 on seeds 0-2 (2026-12-24); the tiny preset
-    before the learning study's options succeeded on none. The evaluation batch is the CLI's (10; 4 rows padded),
-    so the compiled program is the one the fixture's evaluation used."""
-    from experiments import configs
-    from experiments.evaluate import evaluate_checkpoint
-
-    run = configs.policy_preset("tiny")
-    r = evaluate_checkpoint(tiny["policy"], POLICY_TASK, episodes=6, seed=run.collect.seed,
-                            max_keyframes=run.eval.max_keyframes, batch_size=run.eval.batch_size)
-    assert r["episodes"] == 6 and sum(r["successes"]) >= 3, r
+    """The tiny policy, run in closed loop by the CLI from its 6 demonstrations' initial layouts (the fixture's
+    ``POLICY_EVAL_ARGS``: env seed = the collection's, episodes 0-5), succeeds on at least half of them: 6 of 6 on
+    seeds 0-2 (2026-12-24); the tiny preset before the learning study's options succeeded on none."""
+    ev = json.load(open(os.path.join(tiny["policy"], "eval.json")))
+    assert len(ev) == 1 and ev[0]["seed"] == 0 and ev[0]["episodes"] == 6, ev
+    assert sum(ev[0]["successes"]) >= 3, ev
 
 
 def test_policy_run_files_and_eval(tiny):
@@ -116,7 +111,7 @@ def test_policy_run_files_and_eval(tiny):
     T = ckpt_lib.read_config_dict(d)["train"]["steps"]
     assert steps == sorted({int(round(0.8 * T)), T}), steps  # the paper's 80% and final checkpoints
     ev = json.load(open(os.path.join(d, "eval.json")))
-    assert len(ev) == 1 and ev[0]["episodes"] == 10 and ev[0]["seed"] == 1000, ev  # new layouts
+    assert len(ev) == 1 and ev[0]["task"] == POLICY_TASK and ev[0]["shift"] == "none", ev
     assert ev[0]["success"] == pytest.approx(np.mean(ev[0]["successes"]))
     assert ev[0]["ci_low"] <= ev[0]["success"] <= ev[0]["ci_high"]
 
@@ -153,7 +148,7 @@ def test_policy_cli_rerun_passes_the_workdir_check(tiny):
     from experiments import policy, prepare
 
     argv = ["--task", POLICY_TASK, "--workdir", tiny["policy"], "--teacher", tiny["teacher"],
-            "--data.root", tiny["policy_data"]]
+            "--data.root", tiny["policy_data"], *POLICY_EVAL_ARGS]
     _, run = policy.parse(argv)
     prepare.check_workdir(prepare._resolved(run))
     _, changed = policy.parse(argv + ["--policy.lr", "0.5"])

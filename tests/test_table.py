@@ -151,7 +151,7 @@ def test_checkpoint_choice_reads_validation_only(first_run, tiny, tmp_path, monk
     calls = r["choose"].calls
     assert calls, "choose_step was never called"
     for (val,), _ in calls:
-        assert sorted(val) == [240, 300]  # the tiny policy's 80% and final checkpoints
+        assert sorted(val) == [480, 600]  # the tiny policy's 80% and final checkpoints
         for recs in val.values():
             for rec in recs:
                 assert rec["spec"]["split"] == "validation" and rec["spec"]["shift"] == "none"

@@ -187,8 +187,8 @@ print("PSNR over the 18 novel views:", float(jnp.mean(metrics.psnr(jnp.asarray(o
 
 nb([
     ("md", "# 03 · The GEM3D policy (tiny)\n\nTrain (or load) a tiny distilled policy on `meat_on_grill`, roll it "
-           "out in the batched MJX world from its 6 demonstrations' initial layouts (env seed 0), at the train view "
-           "and with the camera turned 60 degrees about the robot, and look at the frames. The tiny policy "
+           "out in the batched MJX world from four of its 6 demonstrations' initial layouts (env seed 0), at the "
+           "train view and with the camera turned 60 degrees about the robot, and look at the frames. The tiny policy "
            "reproduces its demonstrations at the train view; on new layouts it succeeds ~20% of the time, and the "
            "presets that generalise are `tiny20` (CPU, ~1 h) and `small` (GPU, minutes)."),
     ("code", INSTALL),
@@ -209,10 +209,10 @@ print("policy", agent.cfg.distill, "D =", agent.cfg.D, "checkpoint step", agent.
     ("code", '''env = envs.load("meat_on_grill")
 H = agent.run.collect.height
 res = {}
-for shift in ("none", 60.0):  # seed 0, episodes 0-5: the layouts the demonstrations were collected from
+for shift in ("none", 60.0):  # seed 0, episodes 0-3: layouts the demonstrations were collected from (5 keyframes each)
     res[shift] = evaluation.run_episodes(env, agent, task="meat_on_grill", instruction_of=env.instruction,
-                                         num_episodes=6, shift=shift, height=H, width=H, max_keyframes=6,
-                                         batch_size=6, seed=0, show=2)
+                                         num_episodes=4, shift=shift, height=H, width=H, max_keyframes=5,
+                                         batch_size=4, seed=0, show=2)
     r = res[shift]
     print(f"shift {shift}: success {r.rate:.2f} {r.interval}, azimuths {np.round(r.azimuths, 1)}")'''),
     ("code", '''for shift, r in res.items():
