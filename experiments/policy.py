@@ -1,6 +1,6 @@
 """Train a GEM3D policy (PerceiverIO latent dynamics + multi-step distillation) from demonstrations, then evaluate.
 
-    python -m experiments.policy --task meat_on_grill                    # tiny preset: CPU, ~2.5 minutes
+    python -m experiments.policy --task meat_on_grill                    # tiny preset: CPU, ~3 minutes
     python -m experiments.policy --tasks phone_on_base,meat_on_grill,turn_tap --preset default
     python -m experiments.policy --task turn_tap --policy.distill none    # PerAct-style baseline
     python -m experiments.policy --task turn_tap --teacher runs/pretrain_default --train.steps 5000

@@ -163,7 +163,7 @@ def test_checkpoint_choice_reads_validation_only(first_run, tiny, tmp_path, monk
     assert {o[1] for o in order[2:]} == {chosen}
     # flip the validation result: the choice (and so the reported cells) follow, the reported units play no part
     root, out = _copy(r, tmp_path)
-    other = 240 if chosen == 300 else 300
+    other = 480 if chosen == 600 else 600
     u = table.Units(os.path.join(root, "units"))
     for st, s in ((chosen, 0.0), (other, 1.0)):
         uid = f"eval__{POLICY_TASK}__gem3d__s0__{POLICY_TASK}__validation__none__step{st}"
