@@ -104,8 +104,9 @@ def main(argv=None) -> int:
                                         max_keyframes=run.eval.max_keyframes, batch_size=run.eval.batch_size,
                                         seed=run.eval.seed, strip=os.path.join(run.workdir, f"eval_{task}_{shift}.png"))
                 rows.append(r)
+                where = ("new layouts" if run.eval.seed != run.collect.seed else "the demonstrations' layouts")
                 print(f"eval {task} shift={shift}: success {r['success']:.2f} (95% interval "
-                      f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}]) over {r['episodes']} episodes on new layouts "
+                      f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}]) over {r['episodes']} episodes on {where} "
                       f"(env seed {run.eval.seed}; the demonstrations' is {run.collect.seed})", flush=True)
         write_json_atomic(os.path.join(run.workdir, "eval.json"), rows)
         if run.preset == "tiny":
