@@ -38,13 +38,18 @@
 # (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared), GUESS_S (cost assumed for a unit never timed, 240), GUESS_EVAL_S (the same for an evaluation, 40), COMMIT,
 # PARALLEL (1; N: N tables side by side on the one GPU over disjoint groups of the tasks, or of the methods with
 # PARALLEL_BY=methods (the multi-task protocol's only split), sharing one units folder, each with
-# 0.9/N of its memory, planning every unit at COST_SCALE times its timed cost: 1.5 when PARALLEL > 1. First GPU call
+# 0.9/N of its memory, planning every unit at COST_SCALE times its timed cost (default PARALLEL). First GPU call
 # (H200, 2026-12-24, TASKS=turn_tap METHODS=gem3d,peract PARALLEL=2 PARALLEL_BY=methods BUDGET=480): the PerAct table
 # retrained its policy and evaluated it in 296 s; the GEM3D table priced its policy at 1.5 x 281 = 421 s against 432 s
 # left and started nothing, so no side-by-side timing yet: give such a call BUDGET=560, or COST_SCALE=1.2;
 # on CPU, PRESET=tiny TASKS=meat_on_grill,phone_on_base METHODS=peract STEPS=20 EPISODES=4 VAL_EPISODES=4
 # MAX_KEYFRAMES=2 PARALLEL=2: both tables complete in 72 and 87 s, and the one report and state.tar hold both tasks;
 # TASKS=meat_on_grill METHODS=peract,gnfactor PARALLEL_BY=methods: 56 and 79 s, one report of both methods).
+# Measured on an H100 (2026-12-24, small preset, GEM3D policies of 9,000 steps): three tables side by side
+# (PARALLEL=3 COST_SCALE=1.2) ran 11 steps/s each, 33 in all, where one table alone ran ~45 steps/s (two policies
+# and their evaluations in 477 s): policy training is GPU-bound, so side by side it is slower in all, and all three
+# policies were cut at step ~4,250 by the call's end. Hence COST_SCALE defaults to PARALLEL (each unit priced at N
+# times its cost alone); PARALLEL > 1 pays only where units are CPU-bound (collection, tiny presets on CPU).
 # Checked end to end on CPU (2 cores), three calls each on a fresh copy of the tree with the last call's state.tar:
 # PRESET=tiny TASKS=meat_on_grill METHODS=peract,gem3d STEPS=20 EPISODES=4 VAL_EPISODES=4 MAX_KEYFRAMES=2, then
 # 1) SEEDS=0 BUDGET=580 PRETRAIN_ARGS="--train.steps 10": teacher, 2 policies, 10 evaluations, complete in 330 s;
@@ -66,6 +71,10 @@
 # Later that day turn_tap's expert changed (version 2: the turn is always counter-clockwise; envs/tasks/tap.py). The
 # same command now retires the table's two turn_tap policies of the old expert (units to units/stale/, runs to
 # policies/stale/) and trains them again: two more calls, one per policy.
+# Seed 1, later still (H100, commit 0a6b6ca), one call per task, each training its task's two policies (~200 s
+# each alone on the GPU) and evaluating them: TASKS=meat_on_grill (477 s), then TASKS=phone_on_base (476 s), with
+# METHODS=gem3d,peract SEEDS=0,1 BUDGET=530. Left: TASKS=turn_tap SEEDS=0,1 (one call), then SEEDS=0,1,2 per task
+# (three calls). The report's "Not run" names the policies the whole grid lacks even when a call's own grid is done.
 # The older small tables were made under the preset's earlier options; to extend one, give them back (a policy
 # directory of other settings is refused):
 #   viewshift_small        STEPS=3000 POLICY_SET="policy.lr=1e-3 policy.grad_clip_norm=0 policy.trans_label_sigma=1.0
@@ -92,7 +101,7 @@ PRETRAIN_ARGS=${PRETRAIN_ARGS:-}
 STATE=${STATE:-gpu_state/state.tar}
 PARALLEL=${PARALLEL:-1}  # tables side by side on the device, over disjoint task or method groups (1: one table)
 PARALLEL_BY=${PARALLEL_BY:-}  # tasks | methods (default: tasks under single_task, methods under multi_task)
-COST_SCALE=${COST_SCALE:-$( [ "$PARALLEL" -gt 1 ] && echo 1.5 || echo 1)}  # their planning cost factor
+COST_SCALE=${COST_SCALE:-$PARALLEL}  # their planning cost factor (side by side on one GPU: N times the cost alone)
 OUT=${OUT:-/tmp/gpu_out}
 if [ -z "${NAME:-}" ]; then
   if [ "$PROTOCOL" = single_task ]; then NAME=viewshift_$PRESET; else NAME=viewshift_multi_$PRESET; fi

@@ -812,6 +812,17 @@ class Table:
                     seen.add(k.id)
         return keys
 
+    @staticmethod
+    def gaps(keys) -> list:
+        """Policies of the table's whole grid that no unit holds: every scope (task, or task set) x method x seed seen
+        in its units, less those present. A table extended a seed or a task at a time by narrower commands (whose own
+        grids are complete) shows this way what it still lacks, e.g. a seed run for two of its three tasks."""
+        have = {(k.scope, k.method, k.seed) for k in keys}
+        scopes = list(dict.fromkeys(k.scope for k in keys))
+        methods = list(dict.fromkeys(k.method for k in keys))
+        seeds = sorted({k.seed for k in keys})
+        return [f"{sc} x {m} x seed {s}" for sc in scopes for m in methods for s in seeds if (sc, m, s) not in have]
+
     def write(self) -> dict:
         from gem3d_jax.checkpoint import write_json_atomic, write_text_atomic
 
@@ -823,7 +834,7 @@ class Table:
         summ = aggregate(rows, tasks, methods, seeds, self.shifts)
         remaining = self.remaining()
         meta = self.meta(rows)
-        summ.update(protocol=self.protocol, name=self.args.name, meta=meta, remaining=remaining)
+        summ.update(protocol=self.protocol, name=self.args.name, meta=meta, remaining=remaining, gaps=self.gaps(keys))
         out = self.args.out
         os.makedirs(out, exist_ok=True)
         base = os.path.join(out, self.args.name)
@@ -1126,8 +1137,16 @@ def markdown(summ, rows) -> str:
     if rem:
         L += [f"{len(rem)} unit(s) of this table are not run yet (rerun the command to continue):", ""]
         L += [f"- {u}" for u in rem[:60]] + ([f"- ... and {len(rem) - 60} more"] if len(rem) > 60 else [])
-    else:
+    gaps = summ.get("gaps", [])
+    if gaps:
+        L += ([""] if rem else []) + [
+            f"{len(gaps)} polic{'y' if len(gaps) == 1 else 'ies'} of the table's grid (every task, method and seed in "
+            "its units) never trained: their cells are missing, and a mean over seeds is over fewer seeds there:", ""]
+        L += [f"- {g}" for g in gaps]
+    if not rem and not gaps:
         L += ["Nothing: every unit of this table is done."]
+    elif not rem:
+        L += ["", "Every unit of the last command's grid is done; a command naming the policies above fills the gaps."]
     L += ["", "Commands:", ""] + [f"    {c}" for c in m["commands"]]
     return "\n".join(L) + "\n"
 
@@ -1354,6 +1373,9 @@ def main(argv=None) -> int:
             print(f"  ... and {len(left) - 20} more")
         return 3
     print("TABLE COMPLETE", flush=True)
+    if summ["gaps"]:
+        print(f"(this command's grid; the table's whole grid lacks {len(summ['gaps'])} policies: "
+              f"{', '.join(summ['gaps'][:6])}{' ...' if len(summ['gaps']) > 6 else ''})", flush=True)
     return 0
 
 

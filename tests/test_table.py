@@ -291,6 +291,16 @@ def test_a_policy_of_an_older_expert_is_retrained(tmp_path, monkeypatch):
     assert f"policy__{meat.id}.json" in left and os.path.isdir(t.policy_dir(meat))
 
 
+def test_gaps_name_the_policies_a_table_extended_piecewise_lacks():
+    """A table grown by narrower commands (seed 1 for two of three tasks) is complete for each command's grid; its
+    report still names the policies its whole grid lacks."""
+    K = table.PolicyKey
+    keys = [K(t, (t,), m, s) for t in ("a", "b", "c") for m in ("gem3d", "peract") for s in (0, 1)
+            if not (t == "c" and s == 1)]
+    assert table.Table.gaps(keys) == ["c x gem3d x seed 1", "c x peract x seed 1"]
+    assert table.Table.gaps(keys[:4]) == []
+
+
 def test_relative_drop_by_hand():
     assert table.relative_drop(0.5, 0.3) == pytest.approx(0.4)
     assert table.relative_drop(0.0, 0.1) is None and table.relative_drop(None, 0.1) is None
