@@ -183,8 +183,9 @@ def policy_preset(name: str) -> PolicyRun:
             data=PolicyDataConfig(root="runs/data_tiny/front", max_episodes=6),
             collect=CollectConfig(episodes=6, height=32, width=32, batch_size=4),  # batch 4: see pretrain tiny
             train=PolicyTrainConfig(steps=600, batch_size=2, log_every=20),
-            # 10 new layouts (env seed 1000, disjoint from the demonstrations' seed 0), one batch
-            eval=EvalConfig(episodes=10, max_keyframes=10, shifts=("none",), batch_size=10),
+            # 10 new layouts (env seed 1000, disjoint from the demonstrations' seed 0), in batches of 4: the
+            # physics program the collection compiled in this process (a batch of 10 compiled its own)
+            eval=EvalConfig(episodes=10, max_keyframes=10, shifts=("none",), batch_size=4),
         )
     if name == "small":
         # The first preset meant to act: 20 demonstrations at 64x64, SE(3) augmentation on, D = 32 (2 cm voxels,

@@ -23,18 +23,19 @@ import dataclasses
 import os
 import sys
 
-from experiments._cli import HelpFormatter, TASK_NAMES
+from experiments._cli import OVERRIDES_EPILOG, HelpFormatter, TASK_NAMES
 from experiments.configs import PRESETS
 from gem3d_jax.errors import cli
 
 
 def parse(argv):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter, epilog=OVERRIDES_EPILOG)
     p.add_argument("--task", default=None, help=f"one task ({TASK_NAMES}; None: meat_on_grill)")
     p.add_argument("--tasks", default=None, help="comma list: one multi-task policy")
     p.add_argument("--preset", default="tiny", choices=PRESETS, help="sizes, data and schedule (experiments/configs.py)")
     p.add_argument("--workdir", default=None, help="run directory (None: the preset's)")
     p.add_argument("--teacher", default=None, help="pretraining run directory of the teacher (None: the preset's, pretrained first when missing)")
+    p.add_argument("--show-config", action="store_true", help="print every config flag with its value and exit")
     p.add_argument("--no-eval", action="store_true", help="skip the closed-loop evaluation after training")
     args, rest = p.parse_known_args(argv)
     from experiments import configs
@@ -75,6 +76,11 @@ def _aux_override(rest: list) -> str | None:
 @cli
 def main(argv=None) -> int:
     args, run = parse(sys.argv[1:] if argv is None else argv)  # a bad value stops here, before anything is written
+    if args.show_config:
+        from experiments._cli import config_flags
+
+        print(config_flags(run))
+        return 0
     from envs.rollout import enable_compilation_cache  # (after parsing: --help needs no jax)
 
     enable_compilation_cache()

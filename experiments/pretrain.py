@@ -18,17 +18,18 @@ import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
 
-from experiments._cli import HelpFormatter
+from experiments._cli import OVERRIDES_EPILOG, HelpFormatter
 from experiments.configs import PRESETS
 from gem3d_jax.errors import cli
 
 
 def parse(argv):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter, epilog=OVERRIDES_EPILOG)
     p.add_argument("--preset", default="tiny", choices=PRESETS, help="sizes, data and schedule (experiments/configs.py)")
     p.add_argument("--method", default=None, choices=["gem3d", "manigaussian"],
                    help="GEM3D or the ManiGaussian-style baseline (None: the preset's, GEM3D)")
     p.add_argument("--workdir", default=None, help="run directory (None: the preset's, runs/pretrain_<preset>)")
+    p.add_argument("--show-config", action="store_true", help="print every config flag with its value and exit")
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation and its picture")
     args, rest = p.parse_known_args(argv)
     from experiments import configs
@@ -48,6 +49,11 @@ def parse(argv):
 @cli
 def main(argv=None) -> int:
     args, run = parse(sys.argv[1:] if argv is None else argv)  # a bad value stops here, before anything is written
+    if args.show_config:
+        from experiments._cli import config_flags
+
+        print(config_flags(run))
+        return 0
     from envs.rollout import enable_compilation_cache  # (after parsing: --help needs no jax)
 
     enable_compilation_cache()

@@ -41,7 +41,7 @@ POLICY_TASK = "meat_on_grill"
 # The fixture's policy CLI evaluates on its 6 demonstrations' own layouts (env seed = the collection's, 0) instead of
 # the preset's 10 new layouts: the check that the tiny policy reproduces its demonstrations in closed loop
 # (tests/test_pipeline.py), at no extra cost.
-POLICY_EVAL_ARGS = ("--eval.seed", "0", "--eval.episodes", "6", "--eval.batch_size", "6")
+POLICY_EVAL_ARGS = ("--eval.seed", "0", "--eval.episodes", "6")  # in the preset's batches of 4 (shared physics)
 
 
 # One short module that needs the artefacts goes first: the worker that takes it builds them, while the other worker
@@ -50,6 +50,11 @@ POLICY_EVAL_ARGS = ("--eval.seed", "0", "--eval.episodes", "6", "--eval.batch_si
 # 560 s (the other worker idle at the end); xdist's default order (largest module first) 665 s, the second worker
 # waiting 286 s on the lock. With this order on a clean clone, cold cache, both workers stay busy to the end.
 TINY_FIRST = ("test_pipeline.py",)
+# Modules that compile the same programs run in one xdist unit, so the second finds them in this process's jit cache
+# (or JAX's persistent one) instead of compiling them again on the other worker at the same time: the pick-block
+# expert at batch 16 (test_world.py, test_keyframes.py). Measured on 2 cores, empty cache: 32 + 30 s apart, 32 + 9 s
+# together.
+SHARED_UNIT = {"test_keyframes.py": "test_world.py"}
 
 
 def pytest_configure(config):
@@ -61,7 +66,7 @@ def pytest_configure(config):
 def pytest_collection_modifyitems(config, items):
     """Order and group the tests for pytest-xdist's ``--dist loadgroup`` (README's test command).
 
-    Units of work: one per module (its module-scoped fixtures run once). Order: ``TINY_FIRST``, the modules that do
+    Units of work: one per module (its module-scoped fixtures run once; ``SHARED_UNIT`` joins two). Order: ``TINY_FIRST``, the modules that do
     not use the artefacts, then the other modules that do.
     """
     def module(item):
@@ -76,7 +81,8 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=rank)  # stable: the collection order within each rank
     if config.pluginmanager.hasplugin("xdist"):
         for item in items:
-            item.add_marker(pytest.mark.xdist_group(module(item)))
+            m = module(item)
+            item.add_marker(pytest.mark.xdist_group(SHARED_UNIT.get(m, m)))
 
 
 _SECONDS_PER_FILE: collections.Counter = collections.Counter()

@@ -98,6 +98,28 @@ def test_cli_refuses_with_one_line_and_writes_nothing(module, argv, names, tmp_p
     assert sorted(os.walk(FIX)) == fixtures_before  # a directory given as input is left as it was
 
 
+@pytest.mark.parametrize("module", ["pretrain", "policy"])
+def test_show_config_lists_flags_that_round_trip(module, tmp_path, monkeypatch, capsys):
+    """``--show-config`` prints every config field as a flag with its value (after the flags given) and does no work;
+    feeding those lines back as flags gives the same run config."""
+    monkeypatch.chdir(tmp_path)
+    mod = importlib.import_module(f"experiments.{module}")
+    assert mod.main(["--show-config", "--train.steps", "7"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "--train.steps 7" in out and "--preset tiny" in out and len(out) > 30
+    assert os.listdir(tmp_path) == []
+    flags = []
+    for ln in out:
+        k, _, v = ln.partition(" ")
+        if k not in ("--preset", "--workdir", "--teacher", "--method") and v:  # the CLI's own flags, and empty ones
+            flags.append(f"{k}={v}")
+    _, run = mod.parse(["--train.steps", "7"])
+    _, again = mod.parse(flags)
+    from gem3d_jax import config as config_lib
+
+    assert config_lib.diff(run, again, ignore=("workdir",)) == []
+
+
 def test_debug_flag_and_environment_show_the_traceback(tmp_path, monkeypatch):
     from experiments import pretrain
 

@@ -59,9 +59,9 @@ def test_pretraining_checkpoint_and_config(tiny):
 @pytest.fixture(scope="module")
 def fit(tiny):
     from gem3d_jax.policy.agent import Agent
-    from gem3d_jax.policy.fit import training_fit
+    from gem3d_jax.policy.fit import keyframe_fit
 
-    return training_fit(Agent.load(tiny["policy"]))
+    return keyframe_fit(Agent.load(tiny["policy"]), per_transition=True)
 
 
 def test_training_fit_reports_fractions(fit):
@@ -74,6 +74,28 @@ def test_training_fit_reports_fractions(fit):
     assert r["both"] <= min(r["trans"], r["rot"]) + 1e-9, r
     # the meat's yaw changes per episode and the rotation labels follow it: the prior is well below 1
     assert r["prior_rot"] < 0.5, r
+
+
+def test_per_keyframe_table_splits_the_demonstrations_chain(fit):
+    """``experiments.fit --per-keyframe``: one row per keyframe k; every demonstration's chain starts at k = 0; the
+    rows count the chain transitions once each; a fit on all three rotation axes never exceeds one axis's, and the
+    rows' gripper fractions, weighted by their counts, give the chain's."""
+    from experiments.fit import per_keyframe_table
+
+    rows = fit["rows"]
+    assert len(rows) == fit["n"] and all(len(r["rot_err_axes"]) == 3 for r in rows)
+    assert all(r["rot_err"] == max(r["rot_err_axes"]) for r in rows)
+    body = [[c.strip() for c in ln.split("|")[1:-1]] for ln in per_keyframe_table(rows)[2:]]
+    ks, ns = [int(c[0]) for c in body], [int(c[1]) for c in body]
+    episodes = {(r["task"], r["episode"]) for r in rows}
+    assert ks == list(range(len(ks))) and len(ks) >= 4 and ns[0] == len(episodes)
+    assert sum(ns) == fit["n_chain"] == sum(r["chain"] for r in rows)
+    pct = lambda c: float(c.rstrip("%"))  # noqa: E731
+    for c in body:
+        assert pct(c[6]) <= min(pct(x) for x in c[3:6]) + 0.5, c
+    chain = [r for r in rows if r["chain"]]
+    grip = sum(pct(c[7]) * n for c, n in zip(body, ns)) / sum(ns)
+    assert abs(grip - 100 * sum(r["grip_ok"] for r in chain) / len(chain)) < 0.6  # rows rounded to 1%
 
 
 def test_policy_learned_beyond_its_label_prior(fit):

@@ -36,7 +36,7 @@ def keyframe_fit(agent, data=None, batch_size: int = 128, per_transition: bool =
     Returns dict(step, n, n_chain, trans, rot, both, grip, p_trans, prior_rot, chain_both) (fractions in [0, 1];
     ``chain_both``: 'both' over the keyframe-chain transitions only); with ``per_transition`` also ``rows``, one
     dict per transition (task, episode, obs_frame, target_frame, time, trans_err (voxels, max over axes), rot_err
-    (bins), grip_ok).
+    (bins, max over the three Euler axes), rot_err_axes (bins per axis), grip_ok, chain).
     """
     cfg = agent.cfg
     data = agent.run.data if data is None else data
@@ -68,7 +68,8 @@ def keyframe_fit(agent, data=None, batch_size: int = 128, per_transition: bool =
     p_t, t_t = cat(preds, "trans_idx"), cat(trues, "trans_idx")
     p_r, t_r = cat(preds, "rot_bins"), cat(trues, "rot_bins")
     t_err = np.max(np.abs(p_t - t_t), axis=-1)
-    r_err = np.max(np.asarray(lab.rot_bin_distance(p_r, t_r, cfg.rot_bins)), axis=-1)
+    r_err_axes = np.asarray(lab.rot_bin_distance(p_r, t_r, cfg.rot_bins))  # (n, 3) bins, per Euler axis
+    r_err = np.max(r_err_axes, axis=-1)
     t_ok, r_ok = t_err <= 1, r_err <= 1
     g_ok = cat(preds, "grip") == cat(trues, "grip")
     mode = collections.Counter(map(tuple, t_r.tolist())).most_common(1)[0][0]
@@ -83,7 +84,8 @@ def keyframe_fit(agent, data=None, batch_size: int = 128, per_transition: bool =
     if per_transition:
         out["rows"] = [dict(task=i["task"], episode=i["episode"], obs_frame=i["obs_frame"],
                             target_frame=i["target_frame"], time=i["time"], trans_err=int(te), rot_err=int(re),
-                            grip_ok=bool(go)) for i, te, re, go in zip(table.info, t_err, r_err, g_ok)]
+                            rot_err_axes=[int(x) for x in ra], grip_ok=bool(go), chain=bool(i["chain"]))
+                       for i, te, re, ra, go in zip(table.info, t_err, r_err, r_err_axes, g_ok)]
     return out
 
 
