@@ -52,8 +52,8 @@ POLICY_EVAL_ARGS = ("--eval.seed", "0", "--eval.episodes", "6")  # in the preset
 TINY_FIRST = ("test_pipeline.py",)
 # Modules that compile the same programs run in one xdist unit, so the second finds them in this process's jit cache
 # (or JAX's persistent one) instead of compiling them again on the other worker at the same time: the pick-block
-# expert at batch 16 (test_world.py, test_keyframes.py). Measured on 2 cores, empty cache: 32 + 30 s apart, 32 + 9 s
-# together.
+# expert at batch 16 (test_world.py, test_keyframes.py). Measured on 2 cores, empty cache, one process at a time:
+# 32 + 30 s apart, 32 + 9 s together (in CI beside the other worker, 803f1fe: 51 + 14 s, the first pays the compile).
 SHARED_UNIT = {"test_keyframes.py": "test_world.py"}
 
 
