@@ -45,7 +45,6 @@ def main(argv=None) -> int:
     if bad:
         raise ConfigError("--steps", bad, f"must be saved steps: {args.checkpoint} has checkpoints at {saved}")
     from gem3d_jax.policy.agent import Agent
-
     from gem3d_jax.policy.fit import keyframe_fit
 
     rows, per_k = [], []

@@ -12,8 +12,9 @@ the trainer samples); ``keyframe_fit(agent, data=PolicyDataConfig(root=...))`` o
   prior_rot  the fraction a constant prediction of the most common rotation label would get (the label prior:
              on the tasks with a per-episode object yaw, every episode's keyframes share one rotation label, so a
              head that has learned nothing but the prior scores about 1 / episodes here).
-``kf_only`` restricts the report to the keyframe chain (o_0 -> kf_1 -> ... , the transitions a closed loop sees),
-leaving out the demo-augmentation starts.
+``chain_both`` is 'both' over the keyframe chain only (o_0 -> kf_1 -> ..., the transitions a closed loop sees, without
+the demo-augmentation starts); ``per_transition=True`` adds one row per transition with its errors per rotation axis
+(``python -m experiments.fit --per-keyframe`` tabulates them per keyframe of the chain).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy as np
 from gem3d_jax.policy import data as data_lib
 from gem3d_jax.policy import labels as lab
 
-__all__ = ["keyframe_fit", "training_fit", "transition_observations"]
+__all__ = ["keyframe_fit", "transition_observations"]
 
 
 def keyframe_fit(agent, data=None, batch_size: int = 128, per_transition: bool = False) -> dict:
@@ -98,8 +99,3 @@ def transition_observations(dev: dict, ids: jax.Array, batch: dict) -> dict:
     return {"rgb": batch["rgb"], "depth": dev["frames"]["depth"][fi].astype(jnp.float32) * DEPTH_SCALE,
             "K": dev["frames"]["K"][fi], "cam2world": dev["frames"]["cam2world"][fi], "proprio": batch["proprio"],
             "lang_ids": batch["lang_ids"], "lang_mask": batch["lang_mask"]}
-
-
-def training_fit(agent, batch_size: int = 128) -> dict:
-    """The fit on the agent's own training transitions (``keyframe_fit`` with its run's data)."""
-    return keyframe_fit(agent, None, batch_size)
