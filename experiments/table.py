@@ -528,7 +528,8 @@ class Table:
         """The policy's unit (trained, adopted or found), or None when the budget stops the run."""
         uid = f"policy__{key.id}"
         rec = self._current_policy_record(key)
-        if rec is not None and (self._has_checkpoints(rec["workdir"], rec["steps"]) or self._evals_done(key, rec)):
+        if rec is not None and (self._has_checkpoints(rec["workdir"], self.needed_steps(key, rec))
+                                or self._evals_done(key, rec)):
             return rec
         src = self._source(key)
         workdir = src or self.policy_dir(key)
@@ -709,6 +710,13 @@ class Table:
         print(f"{key.id} {task} {split} {shift} step {step}: success {r['success']:.2f} "
               f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}] ({r['episodes']} episodes, {r['wall_s']:.0f} s)", flush=True)
         return rec
+
+    def needed_steps(self, key: PolicyKey, prec: dict) -> list:
+        """The checkpoint steps the policy's remaining evaluations read: once its validations have chosen a step,
+        only that one (a later call may carry that checkpoint alone, experiments/table_state.py); before, all of
+        ``prec["steps"]`` (the 80% and the final checkpoint)."""
+        best = self.chosen_step(key, prec)
+        return list(prec["steps"]) if best is None else [best]
 
     def chosen_step(self, key: PolicyKey, prec: dict) -> int | None:
         """The step the validation episodes choose, or None while a validation unit is missing."""

@@ -9,7 +9,7 @@ that lets the next machine resume, in priority order and under a size limit (gro
 2. each teacher's config, metrics and exported parameters (what the policies distil from);
 3. every policy's config, tokenizer, teacher record and training curve (the table's curves and provenance);
 4. the checkpoints of each policy whose evaluations are unfinished (or whose training is: resumed from its latest
-   checkpoint), smallest first;
+   checkpoint), smallest first; only the chosen step's once the validations have chosen it;
 5. a teacher's latest checkpoint while it has no export yet (its pretraining resumes from it).
 
 Demonstrations and pretraining data are left out: they are re-collected deterministically (collection seed 0).
@@ -24,6 +24,7 @@ import argparse
 import glob
 import json
 import os
+import re
 import tarfile
 
 LIMIT_MIB = 15.5  # what one file may be to come back from the GPU machine (16 MiB), with room for tar's headers
@@ -55,6 +56,21 @@ def remaining(name: str) -> list:
         return []
 
 
+def needed_checkpoints(policy_dir: str, left: list) -> list:
+    """What of ``policy_dir``/ckpt the table's remaining units ``left`` read: when the policy is trained and every
+    remaining evaluation of it names its step (``..._step7200``: the validations have chosen it), only those steps'
+    directories (a small-preset policy keeps five checkpoints of ~8.5 MiB; one fits the state where five do not);
+    otherwise (training to resume, or validations whose choice is still open) the whole ``ckpt`` folder."""
+    pid = os.path.basename(policy_dir)
+    mine = [u for u in left if u == "policy__" + pid or u.startswith("eval__" + pid + "__")]
+    steps = [re.fullmatch(r"eval__.*__step(\d+)", u) for u in mine]
+    ckpt = os.path.join(policy_dir, "ckpt")
+    if not mine or not all(steps):
+        return [ckpt]
+    dirs = [os.path.join(ckpt, s) for s in sorted({m.group(1) for m in steps}, key=int)]
+    return dirs if all(os.path.isdir(d) for d in dirs) else [ckpt]
+
+
 def groups(name: str, preset: str) -> list:
     """[(what, [paths])] in the order ``pack`` adds them; paths relative to the project root (the current
     directory), as the table and its run directories name them."""
@@ -73,7 +89,7 @@ def groups(name: str, preset: str) -> list:
     unfinished = [p for p in pols if os.path.isdir(os.path.join(p, "ckpt")) and any(
         u == "policy__" + os.path.basename(p) or u.startswith("eval__" + os.path.basename(p) + "__") for u in left)]
     for p in sorted(unfinished, key=lambda p: _size(os.path.join(p, "ckpt"))):
-        out.append((f"checkpoints of {p} (unfinished)", [os.path.join(p, "ckpt")]))
+        out.append((f"checkpoints of {p} (unfinished)", needed_checkpoints(p, left)))
     for d in teachers:
         if not os.path.exists(os.path.join(d, "export", "params.npz")) and os.path.isdir(os.path.join(d, "ckpt")):
             steps = sorted((s for s in glob.glob(os.path.join(d, "ckpt", "*")) if os.path.basename(s).isdigit()),

@@ -363,6 +363,20 @@ def test_rerun_after_kill_skips_finished_units(first_run, tiny, tmp_path, monkey
     assert sorted(map(key, rows)) == sorted(map(key, first_run["rows"]))
 
 
+def test_a_trained_policy_needs_only_its_chosen_checkpoint(first_run, tiny, tmp_path, monkeypatch):
+    """Once the validations chose a step, the remaining reported evaluations read only that checkpoint: a later GPU
+    call that carried just it (experiments/table_state.py) evaluates the policy instead of retraining it."""
+    root, out = _copy(first_run, tmp_path)
+    best = int(next(x["step"] for x in first_run["rows"] if x["split"] == "report"))
+    gone = f"eval__{POLICY_TASK}__gem3d__s0__{POLICY_TASK}__report__moderate"
+    for f in os.listdir(os.path.join(root, "units")):
+        if f.startswith(gone):
+            os.remove(os.path.join(root, "units", f))
+    monkeypatch.setattr(table.Table, "_checkpoint_steps", staticmethod(lambda workdir: [best]))
+    rc, _, ev = _run(_args(tiny, root, out), monkeypatch)
+    assert rc == 0 and len(ev.calls) == 1 and ev.calls[0][1]["step"] == best
+
+
 def _md_success(md):
     """{(method, shift label): ([cell means], avg)} from the markdown's success table."""
     sec = md.split("## Success (%)")[1].split("\n## ")[0]

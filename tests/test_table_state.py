@@ -33,6 +33,7 @@ def layout(tmp_path, monkeypatch):
         _write(f"runs/t/policies/{pol}/config.json")
         _write(f"runs/t/policies/{pol}/metrics.jsonl")
         _write(f"runs/t/policies/{pol}/ckpt/20/state", ck)
+        _write(f"runs/t/policies/{pol}/ckpt/10/state", ck)  # the 80% checkpoint, which the validations did not choose
     return tmp_path
 
 
@@ -49,6 +50,7 @@ def test_pack_keeps_priority_order_and_leaves_out_what_does_not_fit(layout):
         names = set(tar.getnames())
     assert "runs/pretrain_tiny/export/params.npz" in names and "results/t.json" in names
     assert "runs/t/policies/b__peract__s0/ckpt/20/state" in names
+    assert "runs/t/policies/b__peract__s0/ckpt/10/state" not in names  # b's remaining evaluation reads step 20 only
     assert not any(n.startswith("runs/t/policies/c__peract__s0/ckpt") for n in names)
     assert "runs/t/policies/c__peract__s0/metrics.jsonl" in names
 
@@ -72,3 +74,13 @@ def test_pack_of_nothing_names_the_table(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(FileNotFoundError, match="'nope'"):
         table_state.pack("nope", "tiny", "state.tar", log=lambda *_: None)
+
+
+def test_checkpoints_of_a_policy_whose_choice_is_open_travel_whole(layout):
+    ck = "runs/t/policies/b__peract__s0/ckpt"
+    assert table_state.needed_checkpoints("runs/t/policies/b__peract__s0",
+                                          ["eval__b__peract__s0__b__report__large__step20"]) == [ck + "/20"]
+    for left in (["eval__b__peract__s0__b__report__none__(chosen step)"],  # the validations have not chosen yet
+                 ["policy__b__peract__s0"],  # its training resumes from the latest checkpoint
+                 ["eval__b__peract__s0__b__report__none__step30"]):  # a step that is not on disk
+        assert table_state.needed_checkpoints("runs/t/policies/b__peract__s0", left) == [ck]
