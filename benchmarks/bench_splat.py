@@ -51,6 +51,8 @@ def parse_args(argv=None):
     p.add_argument("--chunk-pallas", type=int, default=4)
     p.add_argument("--chunk-tiled", type=int, default=64)
     p.add_argument("--num-warps", type=int, default=8)
+    p.add_argument("--bwd-groups", type=int, default=1,
+                   help="the Pallas backward's per-warp partial sums (RasterConfig.bwd_groups: 1 or 8)")
     p.add_argument("--no-gsplat", action="store_true", help="skip gsplat even if importable")
     p.add_argument("--budget-s", type=float, default=330.0, help="skip remaining measurements past this time")
     p.add_argument("--seed", type=int, default=0)
@@ -143,7 +145,8 @@ class Ours:
         import jax.numpy as jnp
 
         chunk = a.chunk_pallas if backend == "pallas" else a.chunk_tiled
-        kw = dict(backend=backend, tile_capacity=cap, max_intersections=max_int, chunk=chunk, num_warps=a.num_warps)
+        kw = dict(backend=backend, tile_capacity=cap, max_intersections=max_int, chunk=chunk, num_warps=a.num_warps,
+                  **({"bwd_groups": a.bwd_groups} if backend == "pallas" else {}))
 
         def fwd(g):
             o = splat.render(g, self.rig, a.res, a.res, BACKGROUND, **kw)
