@@ -42,6 +42,9 @@ POLICY_TASK = "meat_on_grill"
 # the preset's 10 new layouts: the check that the tiny policy reproduces its demonstrations in closed loop
 # (tests/test_pipeline.py), at no extra cost.
 POLICY_EVAL_ARGS = ("--eval.seed", "0", "--eval.episodes", "6")  # in the preset's batches of 4 (shared physics)
+# The fixture's policy learns from 6 demonstrations, the learning study's problem (results/policy_learning.md: >= 80%
+# of its keyframes fitted by step 600), where the tiny CLI's default collects 12 to act on more new layouts.
+POLICY_DATA_ARGS = ("--collect.episodes", "6", "--data.max_episodes", "6")
 
 
 # One short module that needs the artefacts goes first: the worker that takes it builds them, while the other worker
@@ -149,6 +152,6 @@ def _build_tiny(root: str) -> dict:
     if not os.path.exists(os.path.join(paths["policy"], "eval.json")):
         policy.main([
             "--task", POLICY_TASK, "--workdir", paths["policy"], "--teacher", paths["teacher"],
-            "--data.root", paths["policy_data"], *POLICY_EVAL_ARGS,
+            "--data.root", paths["policy_data"], *POLICY_DATA_ARGS, *POLICY_EVAL_ARGS,
         ])
     return paths

@@ -15,7 +15,7 @@ from envs import episodes, tasks
 from gem3d_jax import checkpoint as ckpt_lib
 from gem3d_jax.train_utils import read_metrics
 
-from conftest import POLICY_EVAL_ARGS, POLICY_TASK, PRETRAIN_TASK
+from conftest import POLICY_DATA_ARGS, POLICY_EVAL_ARGS, POLICY_TASK, PRETRAIN_TASK
 
 
 def test_collection_wrote_valid_episodes(tiny):
@@ -170,7 +170,7 @@ def test_policy_cli_rerun_passes_the_workdir_check(tiny):
     from experiments import policy, prepare
 
     argv = ["--task", POLICY_TASK, "--workdir", tiny["policy"], "--teacher", tiny["teacher"],
-            "--data.root", tiny["policy_data"], *POLICY_EVAL_ARGS]
+            "--data.root", tiny["policy_data"], *POLICY_DATA_ARGS, *POLICY_EVAL_ARGS]
     _, run = policy.parse(argv)
     prepare.check_workdir(prepare._resolved(run))
     _, changed = policy.parse(argv + ["--policy.lr", "0.5"])
