@@ -59,7 +59,7 @@ def gem3d_model(name: str, **overrides) -> GEM3DConfig:
             loss=LossConfig(render_delta=2),
         )
     elif name == "tiny":
-        cfg = _tiny_gem3d(TINY_D)
+        cfg = _tiny_teacher()
     elif name == "default":
         cfg = GEM3DConfig()
     else:
@@ -103,12 +103,22 @@ def _tiny_gem3d(D: int) -> GEM3DConfig:
     )
 
 
+def _tiny_teacher() -> GEM3DConfig:
+    """The tiny preset's teacher: the tiny sizes with 5^3 = 125 coarse seeds (1,000 points), not 4^3 = 64 (512).
+    With 64 seeds the 100 CPU steps left the chicken of meat_off_grill at 61 / 62% of its points within 3 cm of a
+    predicted point (training seeds 0 / 1; the mean cloud of the training frames: 87%), with 125 at 84 / 96% (grill
+    and steak >= 91%), for ~11 s more of training on 2 cores (2026-12-25, results/pretrain_compare_tiny.md). The
+    small preset's teacher keeps 64: its table's policies distil from it."""
+    cfg = _tiny_gem3d(TINY_D)
+    return dataclasses.replace(cfg, recon=dataclasses.replace(cfg.recon, d=5))
+
+
 TINY_D = 32  # 2 cm voxels: the oracle agent keeps the experts' success at this resolution (tests/test_evaluation.py::test_oracle_keeps_expert_success)
 
 
 def pretrain_preset(name: str) -> PretrainRun:
     if name == "tiny":
-        model = _tiny_gem3d(TINY_D)
+        model = _tiny_teacher()
         return PretrainRun(
             preset="tiny", workdir="runs/pretrain_tiny", model=model, baseline=BaselineConfig.from_gem3d(model),
             data=PretrainDataConfig(root="runs/data_tiny/surround8", tasks=("meat_off_grill",), heldout_episodes=2),
