@@ -187,9 +187,9 @@ print("PSNR over the 18 novel views:", float(jnp.mean(metrics.psnr(jnp.asarray(o
 
 nb([
     ("md", "# 03 · The GEM3D policy (tiny)\n\nTrain (or load) a tiny distilled policy on `meat_on_grill`, roll it "
-           "out in the batched MJX world from four of its 6 demonstrations' initial layouts (env seed 0), at the "
+           "out in the batched MJX world from four of its demonstrations' initial layouts (env seed 0), at the "
            "train view and with the camera turned 60 degrees about the robot, and look at the frames. The tiny policy "
-           "reproduces its demonstrations at the train view; on new layouts it succeeds ~20% of the time, and the "
+           "reproduces its demonstrations at the train view; on new layouts it succeeds 20-30% of the time, and the "
            "presets that generalise are `tiny20` (CPU, ~1 h) and `small` (GPU, minutes)."),
     ("code", INSTALL),
     ("code", '''import os
