@@ -191,8 +191,9 @@ def policy_preset(name: str) -> PolicyRun:
         return PolicyRun(
             preset="tiny", workdir="runs/policy_tiny", policy=pol,
             # 12 demonstrations: the learning study's problem is 6 (tests/conftest.py keeps it), on which the policy
-            # fits its keyframes but acts on 7 / 8 / 5 of 30 new layouts (seeds 0-2); with 12, on 10 / 8 / 12 of 30
-            # and on 5 / 4 / 4 of the CLI's 10 (results/policy_learning.md), for ~15 s more of collection
+            # fits its keyframes but acts on 7 / 8 / 5 of 30 new layouts (seeds 0-2, the 64-seed teacher); with 12, on
+            # 10 / 8 / 12 of 30 (that teacher) and 9 / 5 / 8 (the 125-seed one, now tiny's), on 3 / 3 / 3 of the CLI's
+            # 10 (results/policy_learning.md), for ~15 s more of collection
             data=PolicyDataConfig(root="runs/data_tiny/front", max_episodes=12),
             collect=CollectConfig(episodes=12, height=32, width=32, batch_size=4),  # batch 4: see pretrain tiny
             train=PolicyTrainConfig(steps=600, batch_size=2, log_every=20),

@@ -123,7 +123,7 @@ def main(argv=None) -> int:
 # What a user of the default preset should know about the success it just printed (issue: the entry point a newcomer
 # runs); the figures are in results/policy_learning.md.
 TINY_NOTE = ("note: the tiny preset checks the pipeline in minutes (12 demonstrations at 32x32, 600 steps): it "
-             "succeeds on ~30% of new layouts (8-12 of 30 over training seeds 0-2). Policies that generalise: "
+             "succeeds on ~25% of new layouts (5-9 of 30 over training seeds 0-2). Policies that generalise: "
              "--preset tiny20 on a CPU (~1 h; 52% at the train view for PerAct on meat_on_grill) or --preset small "
              "on one GPU (minutes; 92%).")
 
