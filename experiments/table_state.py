@@ -56,13 +56,19 @@ def remaining(name: str) -> list:
         return []
 
 
+def _units_of(policy_dir: str, left: list) -> list:
+    """The remaining units that belong to the policy in ``policy_dir``: its own (policy__<id>) and its evaluations
+    (eval__<id>__...); the policy is unfinished while there are any."""
+    pid = os.path.basename(policy_dir)
+    return [u for u in left if u == "policy__" + pid or u.startswith("eval__" + pid + "__")]
+
+
 def needed_checkpoints(policy_dir: str, left: list) -> list:
     """What of ``policy_dir``/ckpt the table's remaining units ``left`` read: when the policy is trained and every
     remaining evaluation of it names its step (``..._step7200``: the validations have chosen it), only those steps'
     directories (a small-preset policy keeps five checkpoints of ~8.5 MiB; one fits the state where five do not);
     otherwise (training to resume, or validations whose choice is still open) the whole ``ckpt`` folder."""
-    pid = os.path.basename(policy_dir)
-    mine = [u for u in left if u == "policy__" + pid or u.startswith("eval__" + pid + "__")]
+    mine = _units_of(policy_dir, left)
     steps = [re.fullmatch(r"eval__.*__step(\d+)", u) for u in mine]
     ckpt = os.path.join(policy_dir, "ckpt")
     if not mine or not all(steps):
@@ -85,11 +91,10 @@ def groups(name: str, preset: str) -> list:
     pols = sorted(p for p in glob.glob(os.path.join(root, "policies", "*")) if os.path.isdir(p))
     out.append(("policy configs and curves", [os.path.join(p, f) for p in pols for f in _POLICY_FILES
                                               if os.path.exists(os.path.join(p, f))]))
-    # A policy is unfinished while a unit of its own (policy__<id>) or an evaluation of it (eval__<id>__...) remains.
-    unfinished = [p for p in pols if os.path.isdir(os.path.join(p, "ckpt")) and any(
-        u == "policy__" + os.path.basename(p) or u.startswith("eval__" + os.path.basename(p) + "__") for u in left)]
-    for p in sorted(unfinished, key=lambda p: _size(os.path.join(p, "ckpt"))):
-        out.append((f"checkpoints of {p} (unfinished)", needed_checkpoints(p, left)))
+    need = {p: needed_checkpoints(p, left) for p in pols
+            if os.path.isdir(os.path.join(p, "ckpt")) and _units_of(p, left)}
+    for p in sorted(need, key=lambda p: sum(_size(x) for x in need[p])):  # smallest of what travels first
+        out.append((f"checkpoints of {p} (unfinished)", need[p]))
     for d in teachers:
         if not os.path.exists(os.path.join(d, "export", "params.npz")) and os.path.isdir(os.path.join(d, "ckpt")):
             steps = sorted((s for s in glob.glob(os.path.join(d, "ckpt", "*")) if os.path.basename(s).isdigit()),
