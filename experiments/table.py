@@ -836,7 +836,7 @@ class Table:
 
         rows = self.rows()
         keys = self._all_keys()
-        tasks = list(dict.fromkeys([t for k in self.keys for t in k.tasks] + [t for k in keys for t in k.tasks]))
+        tasks = report_order([t for k in self.keys for t in k.tasks] + [t for k in keys for t in k.tasks])
         methods = list(dict.fromkeys([k.method for k in keys]))
         seeds = sorted({k.seed for k in keys})
         summ = aggregate(rows, tasks, methods, seeds, self.shifts)
@@ -919,6 +919,14 @@ def stale_experts(rec: dict) -> list:
 
 
 # ------------------------------------------------------------------------------------------------ aggregation
+
+
+def report_order(tasks) -> list:
+    """The report's task columns: the paper's Table 2 tasks in its order, then any other task in first-seen order.
+    A table extended one task per command otherwise reorders its columns with each call's --tasks."""
+    seen = list(dict.fromkeys(tasks))
+    rank = {t: i for i, t in enumerate(PAPER_TASKS)}
+    return sorted(seen, key=lambda t: (rank.get(t, len(PAPER_TASKS)), seen.index(t)))
 
 
 def aggregate(rows, tasks, methods, seeds, shifts=SHIFTS) -> dict:

@@ -301,6 +301,14 @@ def test_gaps_name_the_policies_a_table_extended_piecewise_lacks():
     assert table.Table.gaps(keys[:4]) == []
 
 
+def test_report_columns_keep_the_papers_task_order():
+    """Calls extending a table one task at a time must not reorder its columns: the paper's order, then the rest."""
+    assert table.report_order(["turn_tap", "meat_on_grill", "phone_on_base"]) == [
+        "turn_tap", "phone_on_base", "meat_on_grill"]
+    assert table.report_order(["pick_block", "meat_on_grill", "close_jar", "meat_on_grill", "stack_blocks"]) == [
+        "close_jar", "meat_on_grill", "pick_block", "stack_blocks"]
+
+
 def test_relative_drop_by_hand():
     assert table.relative_drop(0.5, 0.3) == pytest.approx(0.4)
     assert table.relative_drop(0.0, 0.1) is None and table.relative_drop(None, 0.1) is None
