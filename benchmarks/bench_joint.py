@@ -1,0 +1,154 @@
+"""Throughput of the joint 3D baselines' train step (issue 18) against PerAct's, measured in one process.
+
+The two joint baselines are PerAct's policy plus an auxiliary branch that renders the decoder volume d0 against the
+demonstration's surround views: GNFactor's NeRF (volume quadrature along ``nerf_rays`` rays,
+gem3d_jax/policy/aux_gnfactor.py) and ManiGaussian's Gaussians (regressed from d0, splatted, plus the dynamics
+branch on o_{t+1}'s views; gem3d_jax/policy/aux_manigaussian.py). The branch is their whole extra cost, so the
+figure to report is each one's step time as a multiple of PerAct's at the same preset, batch and device.
+
+Per method: the preset's policy run (``experiments.configs.policy_preset``, as a joint baseline through
+``policy_aux``), a randomly initialised model (weights do not change the cost), the whole jitted train step
+(``gem3d_jax.policy.train_step.make_train_step``: augmentation, forward, backward, AdamW) on a synthetic batch at the
+preset's image size and batch size (``bench_scaling._policy_batch`` plus 8 surround views of the same size, their
+cameras the surround8 rig). Times: compile seconds, then the median of ``--steps`` steps after ``--warmup``.
+
+    python -m benchmarks.bench_joint --preset tiny --steps 5          # CPU, ~1 min (the smoke test)
+    python -m benchmarks.bench_joint --preset default --out benchmarks/logs/bench_joint_default_h100.md   # GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+METHODS = {"peract": "none", "manigaussian_joint": "manigaussian", "gnfactor": "gnfactor"}
+
+
+def sup_views(run, b: int, rng) -> dict:
+    """The auxiliary branches' supervision for a batch of b: 8 surround views of o_t (and o_{t+1}) at the preset's
+    image size, with the surround8 rig's intrinsics and poses."""
+    import numpy as np
+
+    from envs import cameras
+
+    h, w = run.collect.height, run.collect.width
+    ring = cameras.named_rig("surround8", h, w)
+    V = int(np.asarray(ring.K).shape[0])
+    return dict(sup_rgb=rng.uniform(0, 1, (b, V, h, w, 3)).astype(np.float32),
+                next_sup_rgb=rng.uniform(0, 1, (b, V, h, w, 3)).astype(np.float32),
+                sup_K=np.broadcast_to(np.asarray(ring.K, np.float32), (b, V, 3, 3)).copy(),
+                sup_cam2world=np.broadcast_to(np.asarray(ring.cam2world, np.float32), (b, V, 4, 4)).copy())
+
+
+def time_method(preset: str, method: str, batch_size: int | None, warmup: int, steps: int, seed: int = 0) -> dict:
+    """{method, aux, batch, compile_s, step_ms (median), step_ms_min, steps_per_s, loss} of one method's train step."""
+    import jax
+    import numpy as np
+    from flax import nnx
+
+    from benchmarks.bench_scaling import _policy_batch
+    from experiments import configs
+    from gem3d_jax.policy import train_step as ts_lib
+    from gem3d_jax.policy.model import PolicyModel
+
+    if method not in METHODS:
+        raise SystemExit(f"unknown method {method!r}; choose from {sorted(METHODS)}")
+    run = configs.policy_preset(preset)
+    # PerAct is the policy without distillation: the joint baselines are PerAct plus their branch
+    run = configs.policy_aux(run, METHODS[method]) if METHODS[method] != "none" else run
+    cfg = run.policy.replace(distill="none")
+    B = batch_size or run.train.batch_size
+    rng = np.random.default_rng(seed)
+    batch = _policy_batch(cfg, run, B, rng)
+    if cfg.aux != "none":
+        batch.update(sup_views(run, B, rng))
+    batch = {k: jax.numpy.asarray(v) for k, v in batch.items()}
+    graphdef, state = ts_lib.init_train_state(PolicyModel(cfg, rngs=nnx.Rngs(seed)), cfg)
+    step = ts_lib.make_train_step(graphdef, cfg, None)
+    key = jax.random.key(seed)
+    t = time.perf_counter()
+    compiled = step.jitted.lower(state, batch, key, None).compile()
+    compile_s = time.perf_counter() - t
+    for _ in range(warmup):
+        state, m = compiled(state, batch, key, None)
+    jax.block_until_ready(state)
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        state, m = compiled(state, batch, key, None)
+        jax.block_until_ready((state, m))
+        times.append(time.perf_counter() - t)
+    med = statistics.median(times)
+    return dict(method=method, aux=cfg.aux, batch=B, compile_s=compile_s, step_ms=1e3 * med,
+                step_ms_min=1e3 * min(times), steps_per_s=1.0 / med, loss=float(m["loss"]))
+
+
+def markdown(rows: list[dict], preset: str, device: str, commit: str) -> str:
+    base = next((r for r in rows if r["method"] == "peract"), None)
+    lines = [f"# Joint baselines' train step, preset {preset}", "",
+             f"Device {device}; commit {commit}; `python -m benchmarks.bench_joint --preset {preset}`. Whole jitted "
+             "train step (augmentation, forward, backward, AdamW), synthetic batch; median over the timed steps.", "",
+             "| method | branch | batch | compile (s) | step (ms) | steps/s | x PerAct's step |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ratio = f"{r['step_ms'] / base['step_ms']:.2f}" if base else "-"
+        lines.append(f"| {r['method']} | {r['aux']} | {r['batch']} | {r['compile_s']:.1f} | {r['step_ms']:.1f} | "
+                     f"{r['steps_per_s']:.2f} | {ratio} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--preset", default="tiny", help="experiments/configs.py preset (tiny, tiny20, small, default, "
+                                                     "paper)")
+    ap.add_argument("--methods", default="peract,manigaussian_joint,gnfactor", help="comma-separated, of "
+                                                                                   f"{', '.join(METHODS)}")
+    ap.add_argument("--batch", type=int, default=None, help="batch size (default: the preset's)")
+    ap.add_argument("--warmup", type=int, default=2, help="untimed steps after the compile")
+    ap.add_argument("--steps", type=int, default=10, help="timed steps (the median is reported)")
+    ap.add_argument("--out", default=None, help="write the table (markdown) here and the rows beside it as .json")
+    args = ap.parse_args(argv)
+    import jax
+
+    from experiments.configs import PRESETS
+
+    if args.preset not in PRESETS:
+        raise SystemExit(f"--preset {args.preset!r}: choose from {', '.join(PRESETS)}")
+    if args.steps < 1:
+        raise SystemExit(f"--steps {args.steps}: must be >= 1")
+    dev = jax.devices()[0]
+    device = f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}"
+    rows = []
+    for m in [s for s in args.methods.split(",") if s]:
+        r = time_method(args.preset, m, args.batch, args.warmup, args.steps)
+        rows.append(r)
+        print(f"{m}: {r['step_ms']:.1f} ms/step ({r['steps_per_s']:.2f} steps/s, batch {r['batch']}, compile "
+              f"{r['compile_s']:.0f} s)", flush=True)
+    commit = os.environ.get("COMMIT", "")
+    if not commit:
+        import subprocess
+
+        try:
+            commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                    check=True).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            commit = "unknown"
+    table = markdown(rows, args.preset, device, commit)
+    print(table)
+    if args.out:
+        from gem3d_jax.checkpoint import write_json_atomic, write_text_atomic
+
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        write_text_atomic(args.out, table)
+        write_json_atomic(os.path.splitext(args.out)[0] + ".json", dict(preset=args.preset, device=device,
+                                                                        commit=commit, rows=rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
