@@ -10,7 +10,8 @@ Per method: the preset's policy run (``experiments.configs.policy_preset``, as a
 ``policy_aux``), a randomly initialised model (weights do not change the cost), the whole jitted train step
 (``gem3d_jax.policy.train_step.make_train_step``: augmentation, forward, backward, AdamW) on a synthetic batch at the
 preset's image size and batch size (``bench_scaling._policy_batch`` plus 8 surround views of the same size, their
-cameras the surround8 rig). Times: compile seconds, then the median of ``--steps`` steps after ``--warmup``.
+cameras the surround8 rig). All methods are compiled first; then ``--steps`` rounds each time one step of every
+method in turn (after ``--warmup`` untimed steps), and each method's median is reported.
 
     python -m benchmarks.bench_joint --preset tiny --steps 5          # CPU, ~1 min (the smoke test)
     python -m benchmarks.bench_joint --preset default --out benchmarks/logs/bench_joint_default_h100.md   # GPU
@@ -44,8 +45,8 @@ def sup_views(run, b: int, rng) -> dict:
                 sup_cam2world=np.broadcast_to(np.asarray(ring.cam2world, np.float32), (b, V, 4, 4)).copy())
 
 
-def time_method(preset: str, method: str, batch_size: int | None, warmup: int, steps: int, seed: int = 0) -> dict:
-    """{method, aux, batch, compile_s, step_ms (median), step_ms_min, steps_per_s, loss} of one method's train step."""
+def build_method(preset: str, method: str, batch_size: int | None, seed: int = 0) -> dict:
+    """One method's compiled train step with its state and batch: {method, aux, batch, compile_s, fn, args}."""
     import jax
     import numpy as np
     from flax import nnx
@@ -72,19 +73,36 @@ def time_method(preset: str, method: str, batch_size: int | None, warmup: int, s
     key = jax.random.key(seed)
     t = time.perf_counter()
     compiled = step.jitted.lower(state, batch, key, None).compile()
-    compile_s = time.perf_counter() - t
-    for _ in range(warmup):
-        state, m = compiled(state, batch, key, None)
-    jax.block_until_ready(state)
-    times = []
+    return dict(method=method, aux=cfg.aux, batch=B, compile_s=time.perf_counter() - t, fn=compiled,
+                state=state, args=(batch, key, None))
+
+
+def time_methods(built: list[dict], warmup: int, steps: int) -> list[dict]:
+    """Median step time of each built method. The methods' steps alternate (one step of each per round), so a
+    machine whose speed drifts during the run (a shared CPU) slows them alike and their ratio holds."""
+    import jax
+
+    for b in built:
+        for _ in range(warmup):
+            b["state"], _ = b["fn"](b["state"], *b["args"])
+        jax.block_until_ready(b["state"])
+    times = {b["method"]: [] for b in built}
+    loss = {}
     for _ in range(steps):
-        t = time.perf_counter()
-        state, m = compiled(state, batch, key, None)
-        jax.block_until_ready((state, m))
-        times.append(time.perf_counter() - t)
-    med = statistics.median(times)
-    return dict(method=method, aux=cfg.aux, batch=B, compile_s=compile_s, step_ms=1e3 * med,
-                step_ms_min=1e3 * min(times), steps_per_s=1.0 / med, loss=float(m["loss"]))
+        for b in built:
+            t = time.perf_counter()
+            b["state"], m = b["fn"](b["state"], *b["args"])
+            jax.block_until_ready((b["state"], m))
+            times[b["method"]].append(time.perf_counter() - t)
+            loss[b["method"]] = m["loss"]
+    rows = []
+    for b in built:
+        ts = times[b["method"]]
+        med = statistics.median(ts)
+        rows.append(dict(method=b["method"], aux=b["aux"], batch=b["batch"], compile_s=b["compile_s"],
+                         step_ms=1e3 * med, step_ms_min=1e3 * min(ts), steps_per_s=1.0 / med,
+                         loss=float(loss[b["method"]])))
+    return rows
 
 
 def markdown(rows: list[dict], preset: str, device: str, commit: str) -> str:
@@ -123,12 +141,15 @@ def main(argv=None) -> int:
         raise SystemExit(f"--steps {args.steps}: must be >= 1")
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}"
-    rows = []
-    for m in [s for s in args.methods.split(",") if s]:
-        r = time_method(args.preset, m, args.batch, args.warmup, args.steps)
-        rows.append(r)
-        print(f"{m}: {r['step_ms']:.1f} ms/step ({r['steps_per_s']:.2f} steps/s, batch {r['batch']}, compile "
-              f"{r['compile_s']:.0f} s)", flush=True)
+    methods = list(dict.fromkeys(s for s in args.methods.split(",") if s))
+    built = []
+    for m in methods:
+        built.append(build_method(args.preset, m, args.batch))
+        print(f"{m}: compiled in {built[-1]['compile_s']:.0f} s", flush=True)
+    rows = time_methods(built, args.warmup, args.steps)
+    for r in rows:
+        print(f"{r['method']}: {r['step_ms']:.1f} ms/step ({r['steps_per_s']:.2f} steps/s, batch {r['batch']})",
+              flush=True)
     commit = os.environ.get("COMMIT", "")
     if not commit:
         import subprocess
