@@ -75,6 +75,12 @@
 # each alone on the GPU) and evaluating them: TASKS=meat_on_grill (477 s), then TASKS=phone_on_base (476 s), with
 # METHODS=gem3d,peract SEEDS=0,1 BUDGET=530. Left: TASKS=turn_tap SEEDS=0,1 (one call), then SEEDS=0,1,2 per task
 # (three calls). The report's "Not run" names the policies the whole grid lacks even when a call's own grid is done.
+# 2026-12-25 (commit 428e195), SEEDS=0,1,2: TASKS=meat_on_grill BUDGET=560 (H200, 499 s: GEM3D's seed 2, 357 s of
+# training; PerAct's did not fit the 34 s left), TASKS=meat_on_grill,phone_on_base (H100, 333 s: PerAct meat_on_grill
+# seed 2, 240 s; GEM3D phone_on_base, priced at 391 s, did not fit), TASKS=phone_on_base METHODS=gem3d BUDGET=460
+# (H100, 409 s: 316 s of training). A policy and its evaluations take ~300 s (PerAct) to ~410 s (GEM3D) of a call, so
+# one call holds one GEM3D policy, or two PerAct ones. Left for seed 2: TASKS=phone_on_base METHODS=peract, then
+# TASKS=turn_tap (GEM3D, then PerAct: two calls).
 # The older small tables were made under the preset's earlier options; to extend one, give them back (a policy
 # directory of other settings is refused):
 #   viewshift_small        STEPS=3000 POLICY_SET="policy.lr=1e-3 policy.grad_clip_norm=0 policy.trans_label_sigma=1.0
