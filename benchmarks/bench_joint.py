@@ -14,13 +14,12 @@ cameras the surround8 rig). All methods are compiled first; then ``--steps`` rou
 method in turn (after ``--warmup`` untimed steps), and each method's median is reported.
 
     python -m benchmarks.bench_joint --preset tiny --steps 5          # CPU, ~1 min (the smoke test)
-    python -m benchmarks.bench_joint --preset default --out benchmarks/logs/bench_joint_default_h100.md   # GPU
+    GEM3D_COMMIT=<hash> python -m benchmarks.bench_joint --preset default --out $OUT/bench_joint_default.md   # GPU
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -131,16 +130,15 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=10, help="timed steps (the median is reported)")
     ap.add_argument("--out", default=None, help="write the table (markdown) here and the rows beside it as .json")
     args = ap.parse_args(argv)
-    import jax
-
     from experiments.configs import PRESETS
 
     if args.preset not in PRESETS:
         raise SystemExit(f"--preset {args.preset!r}: choose from {', '.join(PRESETS)}")
     if args.steps < 1:
         raise SystemExit(f"--steps {args.steps}: must be >= 1")
-    dev = jax.devices()[0]
-    device = f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}"
+    from experiments.table import commit as run_commit, device as run_device
+
+    device = run_device()
     methods = list(dict.fromkeys(s for s in args.methods.split(",") if s))
     built = []
     for m in methods:
@@ -150,15 +148,7 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"{r['method']}: {r['step_ms']:.1f} ms/step ({r['steps_per_s']:.2f} steps/s, batch {r['batch']})",
               flush=True)
-    commit = os.environ.get("COMMIT", "")
-    if not commit:
-        import subprocess
-
-        try:
-            commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                    check=True).stdout.strip()
-        except (OSError, subprocess.CalledProcessError):
-            commit = "unknown"
+    commit = run_commit()  # $GEM3D_COMMIT where the tree is no git checkout (the GPU machine); "+dirty" if edited
     table = markdown(rows, args.preset, device, commit)
     print(table)
     if args.out:
