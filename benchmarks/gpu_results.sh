@@ -79,8 +79,11 @@
 # training; PerAct's did not fit the 34 s left), TASKS=meat_on_grill,phone_on_base (H100, 333 s: PerAct meat_on_grill
 # seed 2, 240 s; GEM3D phone_on_base, priced at 391 s, did not fit), TASKS=phone_on_base METHODS=gem3d BUDGET=460
 # (H100, 409 s: 316 s of training). A policy and its evaluations take ~300 s (PerAct) to ~410 s (GEM3D) of a call, so
-# one call holds one GEM3D policy, or two PerAct ones. Left for seed 2: TASKS=phone_on_base METHODS=peract, then
-# TASKS=turn_tap (GEM3D, then PerAct: two calls).
+# one call holds one GEM3D policy, or two PerAct ones. Then (commit d815f9d, all H200): TASKS=phone_on_base,turn_tap
+# METHODS=peract BUDGET=560 (338 s: phone_on_base's PerAct, 327 s; turn_tap's priced at 276 s, did not fit),
+# TASKS=turn_tap METHODS=gem3d,peract BUDGET=560 (411 s: GEM3D's), BUDGET=320 (19 s: 276 s priced, 269 s left,
+# nothing ran: give a lone PerAct policy BUDGET >= 340), BUDGET=350 (263 s: PerAct's; TABLE COMPLETE for the three
+# tasks x three seeds). A call's back files count: with bench logs beside them keep the total at 8 files.
 # The older small tables were made under the preset's earlier options; to extend one, give them back (a policy
 # directory of other settings is refused):
 #   viewshift_small        STEPS=3000 POLICY_SET="policy.lr=1e-3 policy.grad_clip_norm=0 policy.trans_label_sigma=1.0
