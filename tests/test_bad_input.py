@@ -80,6 +80,10 @@ CLI_CASES = [
     ("table", ["--methods", "nope"], "unknown method(s) ['nope']"),
     ("learning", ["--steps", "0"], "--steps=0"),
     ("expert_success", ["--episodes", "0"], "--episodes=0"),
+    ("tolerance", ["--episodes", "0"], "--episodes=0: must be an int >= 1"),
+    ("tolerance", ["--tasks", "turn_taps"], "--tasks='turn_taps': must be one of"),
+    ("tolerance", ["--yaw-deg", "5,x"], "--yaw-deg='5,x': must be comma-separated numbers"),
+    ("tolerance", ["--trans-cm", "-1"], "--trans-cm='-1': must be one or more non-negative numbers"),
     ("pictures", ["--size", "4"], "--size=4"),
     ("pictures", ["--tasks", "nope"], "task='nope'"),
 ]

@@ -67,3 +67,32 @@ def test_recovers_expert_waypoints():
         assert ep["keyframes"].tolist() == settled.tolist()
         err = np.linalg.norm(ep["tcp_pos"][ep["keyframes"]] - k_np["pos"], axis=-1)
         assert err.max() < 0.01, err
+
+
+def test_tolerance_perturbation_turns_yaw_and_moves_in_plane():
+    """experiments.tolerance moves every keyframe of an episode by the same error: top-down poses keep pointing down
+    with their yaw turned by the episode's signed error, positions move in the table plane, the gripper is kept."""
+    import jax.numpy as jnp
+
+    from envs.tasks.expert import keyframes
+    from experiments.tolerance import perturb_keyframes
+    from gem3d_jax.geometry.quaternion import quat_rotate, quat_yaw
+
+    rows = [((0.1, 0.0, 0.3), 0.2, True, False), ((0.1, 0.0, 0.2), 0.2 + 1.9, False, True)]
+    one = keyframes(rows)
+    kfs = jax.tree.map(lambda x: jnp.stack([x, x]), one)  # B = 2 episodes, K = 2
+    yaw = np.array([np.deg2rad(20.0), -np.deg2rad(35.0)])
+    off = np.array([[0.01, -0.02], [0.0, 0.0]])
+    p = perturb_keyframes(kfs, yaw, off)
+    for b in range(2):
+        for k in range(2):
+            got = float(quat_yaw(p.quat[b, k])) - float(quat_yaw(kfs.quat[b, k]))
+            assert abs((got - yaw[b] + np.pi) % (2 * np.pi) - np.pi) < 1e-5
+            down = np.asarray(quat_rotate(p.quat[b, k], jnp.array([0.0, 0.0, 1.0])))
+            np.testing.assert_allclose(down, [0, 0, -1], atol=1e-5)  # the TCP's z still points down
+    np.testing.assert_allclose(np.asarray(p.pos - kfs.pos)[:, :, :2], np.broadcast_to(off[:, None], (2, 2, 2)),
+                               atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(p.pos[..., 2]), np.asarray(kfs.pos[..., 2]))
+    np.testing.assert_array_equal(np.asarray(p.gripper_open), np.asarray(kfs.gripper_open))
+    z = perturb_keyframes(kfs, np.zeros(2), np.zeros((2, 2)))
+    np.testing.assert_allclose(np.asarray(z.quat), np.asarray(kfs.quat), atol=1e-6)
