@@ -58,14 +58,6 @@ TINY_FIRST = ("test_pipeline.py",)
 # expert at batch 16 (test_world.py, test_keyframes.py). Measured on 2 cores, empty cache, one process at a time:
 # 32 + 30 s apart, 32 + 9 s together (in CI beside the other worker, 803f1fe: 51 + 14 s, the first pays the compile).
 SHARED_UNIT = {"test_keyframes.py": "test_world.py"}
-# Seconds per module in CI (.ci/run on 2 cores, 2026-12-25, 1cb3dfa; the "seconds per test file" summary), for the
-# order only: within each rank the longest units go first, so that the last unit either worker runs is a short one
-# (longest-processing-time-first list scheduling; a module missing here counts as 0 s and runs late).
-MEASURED_S = {"test_tasks.py": 95, "test_pretrain_model.py": 80, "test_notebooks.py": 55, "test_policy_model.py": 55,
-              "test_splat.py": 55, "test_parallel.py": 54, "test_evaluation.py": 50, "test_keyframes.py": 38,
-              "test_world.py": 9, "test_joint_baselines.py": 42, "test_nn.py": 25, "test_table.py": 21,
-              "test_old_runs.py": 21, "test_tasks_blocks.py": 15, "test_geometry.py": 12, "test_tasks_safe.py": 9,
-              "test_resume.py": 9, "test_dinov2.py": 7, "test_render.py": 7}
 
 
 def pytest_configure(config):
@@ -78,7 +70,7 @@ def pytest_collection_modifyitems(config, items):
     """Order and group the tests for pytest-xdist's ``--dist loadgroup`` (README's test command).
 
     Units of work: one per module (its module-scoped fixtures run once; ``SHARED_UNIT`` joins two). Order: ``TINY_FIRST``, the modules that do
-    not use the artefacts, then the other modules that do; within each, the longest units first (``MEASURED_S``).
+    not use the artefacts, then the other modules that do.
     """
     def module(item):
         return os.path.basename(str(item.fspath))
@@ -87,11 +79,9 @@ def pytest_collection_modifyitems(config, items):
 
     def rank(item):
         m = module(item)
-        unit = SHARED_UNIT.get(m, m)
-        cost = sum(v for k, v in MEASURED_S.items() if SHARED_UNIT.get(k, k) == unit)  # the unit's, not the module's
-        return ((0 if m in TINY_FIRST else 2) if m in needs_tiny else 1, -cost)
+        return (0 if m in TINY_FIRST else 2) if m in needs_tiny else 1
 
-    items.sort(key=rank)  # stable: the collection order within each module
+    items.sort(key=rank)  # stable: the collection order within each rank
     if config.pluginmanager.hasplugin("xdist"):
         for item in items:
             m = module(item)
