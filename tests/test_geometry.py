@@ -397,6 +397,42 @@ def _to_f(points, bounds, dims):
 _tri = jax.jit(G.trilinear_sample, static_argnames="padding_mode")
 
 
+def test_point_moments_match_per_voxel_covariance_and_show_a_bar_direction():
+    """geometry.point_moments: 12 x the in-voxel covariance (voxel units) against a per-voxel numpy loop on random
+    clouds (masked and outside points dropped, voxels of 0 or 1 point 0); points along a segment of direction theta
+    inside one voxel give a covariance whose principal axis is theta."""
+    rng = np.random.default_rng(0)
+    b = np.array([[-0.3, -0.2, 0.0], [0.3, 0.4, 0.5]], np.float32)
+    D = (4, 5, 3)
+    pts = rng.uniform(b[0] - 0.05, b[1] + 0.05, (300, 3)).astype(np.float32)
+    mask = rng.uniform(size=300) > 0.2
+    got = np.asarray(G.point_moments(jnp.asarray(pts), jnp.asarray(mask), b, D))
+    assert got.shape == D + (6,)
+    size = (b[1] - b[0]) / np.asarray(D)
+    f = (pts - b[0]) / size
+    ijk = np.clip(np.floor(f), 0, np.asarray(D) - 1).astype(int)
+    keep = mask & np.all((pts >= b[0]) & (pts <= b[1]), -1)
+    want = np.zeros(D + (6,))
+    for v in {tuple(x) for x in ijk[keep]}:
+        sel = keep & np.all(ijk == v, -1)
+        if sel.sum() < 2:
+            continue
+        u = f[sel] - np.asarray(v)
+        c = np.cov(u.T, bias=True)
+        want[v] = 12 * np.array([c[0, 0], c[1, 1], c[2, 2], c[0, 1], c[0, 2], c[1, 2]])
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    for theta in (0.3, 1.2, -0.7):  # a bar through one voxel's centre
+        t = np.linspace(-0.4, 0.4, 41)
+        c0 = b[0] + (np.array([1, 2, 1]) + 0.5) * size
+        line = c0 + np.stack([t * np.cos(theta), t * np.sin(theta), 0 * t], -1) * size.min()
+        m = np.asarray(G.point_moments(jnp.asarray(line, jnp.float32), None, b, D))[1, 2, 1]
+        s2 = np.diag(size[:2])  # back to metres: these voxels are not cubes
+        w, vecs = np.linalg.eigh(s2 @ np.array([[m[0], m[3]], [m[3], m[1]]]) @ s2)
+        ang = np.arctan2(vecs[1, -1], vecs[0, -1])
+        assert abs((ang - theta + np.pi / 2) % np.pi - np.pi / 2) < 0.02, (ang, theta)
+        assert w[0] < 1e-6 < w[-1]
+
+
 def test_trilinear_matches_formula_map_coordinates_and_centres():
     rng = np.random.default_rng(8)
     dims = (4, 5, 3)

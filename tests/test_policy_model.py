@@ -214,10 +214,14 @@ def test_part_shapes(cfg, batch):
         heads = {m: TranslationHead(cfg.token_dim, cfg.voxel_dim, 8, 4, m, rngs=rngs)(grid, e["d0"])
                  for m in ("peract", "transpose")}
         mlp = ActionMLP(40, 16, 8, 220, rngs=rngs)(jnp.ones((B, 40)))
-        return e, out, lat, heads, mlp
+        vm = VoxelEncoder(cfg.D, cfg.patch, cfg.bounds_array, cfg.voxel_dim, moments=True, rngs=rngs)
+        moments = (vm.pre.kernel.value, *vm(batch["rgb"], batch["points"], batch["valid"]))
+        return e, out, lat, heads, mlp, moments
 
     del rb
-    e, out, lat, heads, mlp = jax.eval_shape(parts)
+    e, out, lat, heads, mlp, moments = jax.eval_shape(parts)
+    # PolicyConfig.voxel_moments: 6 more input channels (the points' in-voxel spread), the same d0 and tokens
+    assert moments[0].shape == (1, 1, 1, 16, cfg.voxel_dim) and moments[1].shape == e["d0"].shape
     Cv, C = cfg.voxel_dim, cfg.token_dim
     assert e["d0"].shape == (B, 16, 16, 16, Cv)
     assert e["x_t"].shape == (B, 64, C) and e["seq"].shape == (B, 72, C) and e["seq_mask"].shape == (B, 72)

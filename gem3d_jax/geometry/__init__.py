@@ -28,9 +28,9 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
             "inverse_augmentation", "invert_transform", "make_transform", "rotate_about_pivot",
             "sample_yaw_translation"),
     "voxel": ("OCCUPANCY_CHANNELS", "adaptive_avg_pool3d", "feature_volume", "flat_voxel_index", "grid_dims",
-              "occupancy_volume", "patchify_mean", "scatter_mean", "trilinear_sample", "trilinear_sample_normalized",
-              "unflatten_voxel_index", "voxel_centers", "voxel_coords", "voxel_index_to_world", "voxel_size",
-              "world_to_normalized"),
+              "occupancy_volume", "patchify_mean", "point_moments", "scatter_mean", "trilinear_sample",
+              "trilinear_sample_normalized", "unflatten_voxel_index", "voxel_centers", "voxel_coords",
+              "voxel_index_to_world", "voxel_size", "world_to_normalized"),
 }
 
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -37,6 +37,7 @@ __all__ = [
     "world_to_normalized",
     "scatter_mean",
     "occupancy_volume",
+    "point_moments",
     "feature_volume",
     "trilinear_sample",
     "trilinear_sample_normalized",
@@ -212,6 +213,30 @@ def occupancy_volume(
     grids = jnp.meshgrid(*[jnp.arange(d, dtype=dtype) / d for d in dims], indexing="ij")
     index = jnp.stack(grids, axis=-1)
     return jnp.concatenate([mean, index, occ], axis=-1)
+
+
+def point_moments(points: jax.Array, mask: jax.Array | None, bounds, D) -> jax.Array:
+    """(Dx, Dy, Dz, 6): the spread of the points inside each voxel, 12 x their covariance in voxel units, channels
+    [xx, yy, zz, xy, xz, yz]; 0 in empty voxels and in voxels holding one point.
+
+    Ours (PerAct's 10 channels carry the in-voxel mean and nothing of the shape): a thin object's direction inside
+    one voxel, e.g. a tap's handle bar about one voxel wide, shows in its points' covariance (its principal axis),
+    where the mean and the occupancy do not. Offsets u = continuous index - voxel index in [0, 1); cov = E[u u^T] -
+    E[u] E[u]^T, scaled by 12 so that points spread uniformly along one axis of the voxel give 1 on that axis.
+    """
+    points = jnp.asarray(points)
+    if mask is None:
+        mask = jnp.ones(points.shape[:1], bool)
+    dims = grid_dims(D)
+    f = _continuous_index(jnp.where(jnp.isfinite(points), points, 0), bounds, dims)
+    u = f - jnp.clip(jnp.floor(f), 0, jnp.asarray(dims, f.dtype) - 1)
+    i, j = np.triu_indices(3)
+    order = [0, 3, 5, 1, 2, 4]  # triu (xx, xy, xz, yy, yz, zz) -> [xx, yy, zz, xy, xz, yz]
+    uu = (u[:, i] * u[:, j])[:, order]
+    mean, counts = scatter_mean(points, jnp.concatenate([u, uu], -1), mask, bounds, dims)
+    m1, m2 = mean[..., :3], mean[..., 3:]
+    cov = m2 - (m1[..., i] * m1[..., j])[..., order]
+    return jnp.where((counts > 1)[..., None], 12.0 * cov, 0.0)
 
 
 def feature_volume(points: jax.Array, feats: jax.Array, mask: jax.Array | None, bounds, D) -> jax.Array:

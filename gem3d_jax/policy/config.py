@@ -105,6 +105,8 @@ class PolicyConfig:
     spatial_softmax_temp: float = 0.01  # PerAct SpatialSoftmax3D temperature
     head_norm: str = "none"          # the action MLP's input features: 'none' (PerAct) | 'layer' | 'running' (heads.py)
     token_norm: bool = False         # LayerNorm on the fresh encoder's patch tokens (PerAct: none)
+    voxel_moments: bool = False      # + 6 input channels: the points' spread inside each voxel (PerAct: none; a thin
+                                     # bar's direction within a voxel, geometry.point_moments)
     pos_init_std: float = 1.0        # std of the learned positional encoding at init (PerAct: 1)
     pos_encoding: str = "learned"    # 'learned' (PerAct) | 'fourier' (+ fixed 3D Fourier features of the token centres)
     decoder_residual: bool = False   # Perceiver IO's decoder query residual: x_{t+1} = tokens + cross-attn (PerAct: off)
@@ -172,7 +174,7 @@ class PolicyConfig:
         input_dropout=FRACTION, attn_dropout=FRACTION, action_head=one_of("discrete", "l2"), final_dim=count(),
         action_final_dim=count(0), head_hidden=count(), upsample=one_of("peract", "transpose", "conv_transpose"), token_convs=count(0, 16),
         lang_film=FLAG, trans_context=count(0, 6), trans_tokens=FLAG, film_proprio=FLAG, time_features=count(0, 8), rot_res_deg=ROT_RES,
-        spatial_softmax_temp=number(0.0, lo_open=True), head_norm=one_of(*FEATURE_NORMS), token_norm=FLAG,
+        spatial_softmax_temp=number(0.0, lo_open=True), head_norm=one_of(*FEATURE_NORMS), token_norm=FLAG, voxel_moments=FLAG,
         pos_init_std=number(0.0), pos_encoding=one_of("learned", "fourier"), decoder_residual=FLAG, local_head=FLAG,
         trans_weight=WEIGHT, rot_weight=WEIGHT, grip_weight=WEIGHT, coll_weight=WEIGHT,
         distill=one_of(*DISTILL_MODES), teacher_dim=count(), distill_voxels=WEIGHT, lambda_schedule=seq(WEIGHT),

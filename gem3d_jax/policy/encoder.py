@@ -3,6 +3,7 @@
 Fresh encoder (``VoxelEncoder``), per scene:
   front-view points (H, W, 3) world metres + rgb (H, W, 3) in [0, 1] + valid (H, W)
   -> crop to the scene bounds -> PerAct's 10-channel occupancy volume (D, D, D, 10)
+     [ours, ``PolicyConfig.voxel_moments``: + 6 channels of the points' spread inside each voxel (D, D, D, 16)]
   -> Conv3D 1x1 (10 -> C_v) + leaky ReLU = d0 (D, D, D, C_v)            [PerAct: C_v = im_channels = 64]
   -> Conv3D k=p, stride p (C_v -> C_v) + leaky ReLU = token grid (G, G, G, C_v), G = D / p   [paper: 100/5 = 20]
 
@@ -39,8 +40,11 @@ def lrelu(x: jax.Array) -> jax.Array:
     return jax.nn.leaky_relu(x, LRELU_SLOPE)
 
 
-def voxelize_batch(rgb: jax.Array, points: jax.Array, valid: jax.Array, bounds: np.ndarray, D: int) -> jax.Array:
-    """rgb (B, H, W, 3) [0, 1], points (B, H, W, 3) world metres, valid (B, H, W) bool -> (B, D, D, D, 10).
+def voxelize_batch(rgb: jax.Array, points: jax.Array, valid: jax.Array, bounds: np.ndarray, D: int, *,
+                   moments: bool = False) -> jax.Array:
+    """rgb (B, H, W, 3) [0, 1], points (B, H, W, 3) world metres, valid (B, H, W) bool -> (B, D, D, D, 10), or
+    (B, D, D, D, 16) with ``moments``: PerAct's 10 channels, then the in-voxel spread of the points
+    (``geometry.point_moments``, 6 channels; ``PolicyConfig.voxel_moments``).
 
     Pixels outside the scene bounds are cropped (masked) here, so callers need not crop first.
     """
@@ -49,7 +53,10 @@ def voxelize_batch(rgb: jax.Array, points: jax.Array, valid: jax.Array, bounds: 
     col = rgb.reshape(b, -1, 3).astype(jnp.float32)
     m = valid.reshape(b, -1).astype(bool) & geo.in_bounds(pts, bounds)
     bnd = jnp.asarray(bounds, jnp.float32)
-    return jax.vmap(lambda p, c, k: geo.occupancy_volume(p, c, k, bnd, D))(pts, col, m)
+    vol = jax.vmap(lambda p, c, k: geo.occupancy_volume(p, c, k, bnd, D))(pts, col, m)
+    if moments:
+        vol = jnp.concatenate([vol, jax.vmap(lambda p, k: geo.point_moments(p, k, bnd, D))(pts, m)], -1)
+    return vol
 
 
 def patchify_mean_batch(volume: jax.Array, p: int) -> jax.Array:
@@ -61,10 +68,11 @@ class VoxelEncoder(nnx.Module):
     """PerAct's fresh voxel encoder. (rgb, points, valid) batched -> (d0 (B,D,D,D,C_v), grid (B,G,G,G,C_v))."""
 
     def __init__(self, D: int, patch: int, bounds: np.ndarray, voxel_dim: int, in_channels: int = 10, *,
-                 token_norm: bool = False, dtype=jnp.float32, rngs: nnx.Rngs):
+                 token_norm: bool = False, moments: bool = False, dtype=jnp.float32, rngs: nnx.Rngs):
         self.D, self.patch = int(D), int(patch)
         self.bounds = geo.flat_bounds(bounds)  # static: 6 numbers
-        self.pre = nnx.Conv(in_channels, voxel_dim, (1, 1, 1), dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        self.moments = bool(moments)  # + 6 channels of the points' in-voxel spread (voxelize_batch)
+        self.pre = nnx.Conv(in_channels + 6 * self.moments, voxel_dim, (1, 1, 1), dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
         # paper: "patchify", PerAct Conv3D k=5 s=5; we use k=s=p with VALID padding (D must be divisible by p).
         # (a k = s = p conv computed as space-to-depth + matmul: the same function, fast on XLA:CPU too)
         self.patchify = PatchConv3D(voxel_dim, voxel_dim, patch, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
@@ -74,7 +82,7 @@ class VoxelEncoder(nnx.Module):
         self.token_norm = nnx.LayerNorm(voxel_dim, epsilon=1e-5, dtype=jnp.float32, rngs=rngs) if token_norm else None
 
     def __call__(self, rgb: jax.Array, points: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
-        vol = voxelize_batch(rgb, points, valid, geo.bounds_array(self.bounds), self.D)
+        vol = voxelize_batch(rgb, points, valid, geo.bounds_array(self.bounds), self.D, moments=self.moments)
         d0 = lrelu(self.pre(vol))
         grid = lrelu(self.patchify(d0))
         if self.token_norm is not None:

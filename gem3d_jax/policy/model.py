@@ -78,7 +78,7 @@ class PolicyModel(nnx.Module):
             if extractor is not None:
                 raise ValueError(f"extractor is only used with distill='pretrain_finetune', not {cfg.distill!r}")
             volume = VoxelEncoder(cfg.D, cfg.patch, cfg.bounds_array, Cv, cfg.in_channels, token_norm=cfg.token_norm,
-                                  dtype=dt, rngs=rngs)
+                                  moments=cfg.voxel_moments, dtype=dt, rngs=rngs)
         if cfg.lang_encoder == "precomputed":
             if text_features is None:
                 raise ValueError("lang_encoder='precomputed' needs text_features (language.load_text_features)")
