@@ -106,7 +106,8 @@ class PolicyConfig:
     head_norm: str = "none"          # the action MLP's input features: 'none' (PerAct) | 'layer' | 'running' (heads.py)
     token_norm: bool = False         # LayerNorm on the fresh encoder's patch tokens (PerAct: none)
     voxel_moments: bool = False      # + 6 input channels: the points' spread inside each voxel (PerAct: none; a thin
-                                     # bar's direction within a voxel, geometry.point_moments)
+                                     # bar's direction within a voxel, geometry.point_moments). Measured (tiny,
+                                     # turn_tap, 128x128, 3,000 steps): yaw fit 16% against 22% without; off
     pos_init_std: float = 1.0        # std of the learned positional encoding at init (PerAct: 1)
     pos_encoding: str = "learned"    # 'learned' (PerAct) | 'fourier' (+ fixed 3D Fourier features of the token centres)
     decoder_residual: bool = False   # Perceiver IO's decoder query residual: x_{t+1} = tokens + cross-attn (PerAct: off)
