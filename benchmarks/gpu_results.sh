@@ -84,6 +84,8 @@
 # TASKS=turn_tap METHODS=gem3d,peract BUDGET=560 (411 s: GEM3D's), BUDGET=320 (19 s: 276 s priced, 269 s left,
 # nothing ran: give a lone PerAct policy BUDGET >= 340), BUDGET=350 (263 s: PerAct's; TABLE COMPLETE for the three
 # tasks x three seeds). A call's back files count: with bench logs beside them keep the total at 8 files.
+# The `default` preset's policy took the small preset's options on 2026-12-25 (experiments/configs.py) and has not
+# trained yet: its first call, PRESET=default TASKS=meat_on_grill METHODS=peract,gem3d SEEDS=0 TEACHER_BG=1, tests it.
 # The older small tables were made under the preset's earlier options; to extend one, give them back (a policy
 # directory of other settings is refused):
 #   viewshift_small        STEPS=3000 POLICY_SET="policy.lr=1e-3 policy.grad_clip_norm=0 policy.trans_label_sigma=1.0

@@ -255,13 +255,28 @@ def policy_preset(name: str) -> PolicyRun:
             eval=small.eval,
         )
     if name == "default":
-        pol = policy_model("default", total_steps=2000)
+        # One GPU: the default sizes (D = 48, 1,728 tokens, 256 latents x 256, depth 4, PerAct's dropout 0.1) with
+        # the small preset's options that act (the local translation head, lr 3e-3 with a cosine schedule, 5%
+        # warm-up and clipping at 10, half-width labels, the small positional-encoding init, running head
+        # standardisation, the decoder residual, the per-voxel distillation), 9,000 steps at batch 8 as small.
+        # Until 2026-12-25 this preset kept PerAct's and the paper's optimisation (lr 1e-4, constant, the token-grid
+        # head, 2,000 steps at batch 4), under which the small preset's policies succeeded on 17% of new layouts
+        # (results/viewshift_small.md) against 68-71% with these options (results/viewshift_small_v2.md). Not yet
+        # trained at these sizes: the GPU table's first default call is that test. `paper` keeps the paper's.
+        small = policy_preset("small").policy
+        acting = {f: getattr(small, f) for f in (
+            "lr", "grad_clip_norm", "lr_schedule", "warmup_frac", "trans_label_sigma", "rot_label_sigma",
+            "pos_init_std", "head_norm", "decoder_residual", "augment", "trans_tokens", "lang_film", "film_proprio",
+            "trans_context", "distill_voxels")}
+        pol = policy_model("default", total_steps=9000, **acting)
         return PolicyRun(
             preset="default", workdir="runs/policy_default", policy=pol,
             data=PolicyDataConfig(root="runs/data_default/front", max_episodes=20),
             collect=CollectConfig(episodes=20, height=64, width=64, batch_size=20),
-            train=PolicyTrainConfig(steps=2000, batch_size=4, log_every=25),
-            eval=EvalConfig(episodes=50, max_keyframes=25, shifts=("none", "moderate", "large"), batch_size=50),
+            train=PolicyTrainConfig(steps=9000, batch_size=8, log_every=50, save_fractions=(0.2, 0.4, 0.6, 0.8, 1.0)),
+            # 10 keyframes per episode as small: the six view-shift tasks' experts use 5-6 (the paper's 25 would be
+            # 2.5x the evaluation time of the table's calls); water_plants needs 9, stack_blocks 24 (--eval.max_keyframes)
+            eval=EvalConfig(episodes=50, max_keyframes=10, shifts=("none", "moderate", "large"), batch_size=50),
         )
     if name == "paper":
         pol = policy_model("paper")
