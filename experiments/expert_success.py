@@ -36,6 +36,22 @@ def _device_line() -> str:
     return f"{d.platform} ({kind}), {os.cpu_count()} CPU cores, jax {jax.__version__}, {platform.node()}"
 
 
+def episode_keys(env, seed: int, ids):
+    """Env keys (B,) and variations (B,) int32 of episodes ``ids`` (B,) of ``env``'s task: episode i has variation
+    i % num_variations and key fold_in(fold_in(key(seed), task index), i) (the module docstring)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from envs import tasks
+
+    ti = tasks.ALL_TASKS.index(env.name) if env.name in tasks.ALL_TASKS else 99
+    base = jax.random.fold_in(jax.random.key(seed), ti)
+    ids = np.asarray(ids)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(ids))
+    return keys, jnp.asarray(ids % env.num_variations, jnp.int32)
+
+
 def run_scene(names, episodes: int, batch: int, seed: int, random_episodes: int = 0, log=print,
               oracle_d: int = 0) -> list[dict]:
     """Run the experts of the tasks ``names`` (one scene) and return one result row per task; with
@@ -76,8 +92,8 @@ def run_scene(names, episodes: int, batch: int, seed: int, random_episodes: int 
         steps = 0
         for bi in range(n_batches):
             ids = np.arange(bi * batch, (bi + 1) * batch)
-            keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(ids))
-            s = reset(keys, jnp.asarray(var_all[ids], jnp.int32))
+            keys, var = episode_keys(env, seed, ids)
+            s = reset(keys, var)
             kfs = kf_fn(s)
             s_reset = s
             K = kfs.pos.shape[1]

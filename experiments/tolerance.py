@@ -10,8 +10,8 @@ pose once would move all of them:
                              per episode (the grasp, the turn and the retreat keep their relative angles);
   translation error r (cm):  each keyframe's position moved by r in the table plane, in a direction drawn per episode.
 
-Rows: task x error, success over ``--episodes`` seeded episodes (the same layouts for every error; variations
-spread as in ``experiments.expert_success``) with its 95% Wilson interval. Physics is compiled once per scene; the
+Rows: task x error, success over ``--episodes`` seeded episodes (the same layouts for every error; keys and
+variations as ``experiments.expert_success.episode_keys``) with its 95% Wilson interval. Physics is compiled once per scene; the
 errors change only the keyframes' values. Writes ``<out>.md`` (table, command, device, date) and ``<out>.csv``.
 
     python -m experiments.tolerance --tasks turn_tap,meat_on_grill,phone_on_base --episodes 48
@@ -54,15 +54,13 @@ def run_task(name: str, errors: list[tuple[float, float]], episodes: int, batch:
              log=print) -> list[dict]:
     """Success of ``name``'s expert under each (yaw_deg, trans_cm) error; one row per error."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from envs import rollout, tasks
+    from experiments.expert_success import episode_keys
     from gem3d_jax.evaluation import wilson_interval
 
     env = tasks.load(name)
-    ti = tasks.ALL_TASKS.index(env.name) if env.name in tasks.ALL_TASKS else 99
-    base = jax.random.fold_in(jax.random.key(seed), ti)
     reset = rollout.compiled(env, "reset")
     succ_fn = rollout.compiled(env, "success")
     kf_fn = jax.jit(jax.vmap(env.expert_keyframes))
@@ -75,9 +73,7 @@ def run_task(name: str, errors: list[tuple[float, float]], episodes: int, batch:
     t0 = time.perf_counter()
     for bi in range(n_b):
         ids = np.arange(bi * batch, (bi + 1) * batch)
-        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(ids))
-        var = jnp.asarray(ids % env.num_variations, jnp.int32)
-        s0 = reset(keys, var)
+        s0 = reset(*episode_keys(env, seed, ids))
         kfs = kf_fn(s0)
         for ei, (yd, tc) in enumerate(errors):
             yaw = np.deg2rad(yd) * sign[ids]
