@@ -44,8 +44,9 @@ def sup_views(run, b: int, rng) -> dict:
                 sup_cam2world=np.broadcast_to(np.asarray(ring.cam2world, np.float32), (b, V, 4, 4)).copy())
 
 
-def build_method(preset: str, method: str, batch_size: int | None, seed: int = 0) -> dict:
-    """One method's compiled train step with its state and batch: {method, aux, batch, compile_s, fn, args}."""
+def build_method(preset: str, method: str, batch_size: int | None, seed: int = 0, sets: tuple = ()) -> dict:
+    """One method's compiled train step with its state and batch: {method, aux, batch, compile_s, fn, args}.
+    sets: ``FIELD=VALUE`` overrides of the preset's run (``policy.conv_impl=s2b``), as the CLIs' ``--FIELD VALUE``."""
     import jax
     import numpy as np
     from flax import nnx
@@ -58,6 +59,10 @@ def build_method(preset: str, method: str, batch_size: int | None, seed: int = 0
     if method not in METHODS:
         raise SystemExit(f"unknown method {method!r}; choose from {sorted(METHODS)}")
     run = configs.policy_preset(preset)
+    if sets:
+        from gem3d_jax import config as config_lib
+
+        run = config_lib.apply_overrides(run, ["--" + kv for kv in sets])
     # PerAct is the policy without distillation: the joint baselines are PerAct plus their branch
     run = configs.policy_aux(run, METHODS[method]) if METHODS[method] != "none" else run
     cfg = run.policy.replace(distill="none")
@@ -104,10 +109,11 @@ def time_methods(built: list[dict], warmup: int, steps: int) -> list[dict]:
     return rows
 
 
-def markdown(rows: list[dict], preset: str, device: str, commit: str) -> str:
+def markdown(rows: list[dict], preset: str, device: str, commit: str, sets=()) -> str:
     base = next((r for r in rows if r["method"] == "peract"), None)
+    extra = "".join(f" --set {kv}" for kv in sets)
     lines = [f"# Joint baselines' train step, preset {preset}", "",
-             f"Device {device}; commit {commit}; `python -m benchmarks.bench_joint --preset {preset}`. Whole jitted "
+             f"Device {device}; commit {commit}; `python -m benchmarks.bench_joint --preset {preset}{extra}`. Whole jitted "
              "train step (augmentation, forward, backward, AdamW), synthetic batch; median over the timed steps.", "",
              "| method | branch | batch | compile (s) | step (ms) | steps/s | x PerAct's step |",
              "|---|---|---|---|---|---|---|"]
@@ -128,8 +134,13 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=None, help="batch size (default: the preset's)")
     ap.add_argument("--warmup", type=int, default=2, help="untimed steps after the compile")
     ap.add_argument("--steps", type=int, default=10, help="timed steps (the median is reported)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a field of the preset's run for every method (repeatable): policy.conv_impl=s2b")
     ap.add_argument("--out", default=None, help="write the table (markdown) here and the rows beside it as .json")
     args = ap.parse_args(argv)
+    bad = [kv for kv in args.set if "=" not in kv]
+    if bad:
+        raise SystemExit(f"--set {bad[0]!r}: expected FIELD=VALUE (e.g. policy.conv_impl=s2b)")
     from experiments.configs import PRESETS
 
     if args.preset not in PRESETS:
@@ -142,14 +153,14 @@ def main(argv=None) -> int:
     methods = list(dict.fromkeys(s for s in args.methods.split(",") if s))
     built = []
     for m in methods:
-        built.append(build_method(args.preset, m, args.batch))
+        built.append(build_method(args.preset, m, args.batch, sets=tuple(args.set)))
         print(f"{m}: compiled in {built[-1]['compile_s']:.0f} s", flush=True)
     rows = time_methods(built, args.warmup, args.steps)
     for r in rows:
         print(f"{r['method']}: {r['step_ms']:.1f} ms/step ({r['steps_per_s']:.2f} steps/s, batch {r['batch']})",
               flush=True)
     commit = run_commit()  # $GEM3D_COMMIT where the tree is no git checkout (the GPU machine); "+dirty" if edited
-    table = markdown(rows, args.preset, device, commit)
+    table = markdown(rows, args.preset, device, commit, args.set)
     print(table)
     if args.out:
         from gem3d_jax.checkpoint import write_json_atomic, write_text_atomic
@@ -157,7 +168,7 @@ def main(argv=None) -> int:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         write_text_atomic(args.out, table)
         write_json_atomic(os.path.splitext(args.out)[0] + ".json", dict(preset=args.preset, device=device,
-                                                                        commit=commit, rows=rows))
+                                                                        commit=commit, sets=args.set, rows=rows))
     return 0
 
 

@@ -84,8 +84,22 @@
 # TASKS=turn_tap METHODS=gem3d,peract BUDGET=560 (411 s: GEM3D's), BUDGET=320 (19 s: 276 s priced, 269 s left,
 # nothing ran: give a lone PerAct policy BUDGET >= 340), BUDGET=350 (263 s: PerAct's; TABLE COMPLETE for the three
 # tasks x three seeds). A call's back files count: with bench logs beside them keep the total at 8 files.
-# The `default` preset's policy took the small preset's options on 2026-12-25 (experiments/configs.py) and has not
-# trained yet: its first call, PRESET=default TASKS=meat_on_grill METHODS=peract,gem3d SEEDS=0 TEACHER_BG=1, tests it.
+# The `default` preset's policy took the small preset's options on 2026-12-25 (experiments/configs.py). Its first
+# call (H100, commit 175b730, PRESET=default TASKS=meat_on_grill METHODS=peract,gem3d SEEDS=0 TEACHER_BG=1 BUDGET=560
+# STATE=gpu_state/default.tar: its own state file, so the small table's stays as it is) finished nothing: the nine
+# scenes' pretraining data (50 surround-8 episodes each, nine processes) took 232 s beside the policy's own
+# demonstrations (162 s, 118 s of it compiling); the teacher then ran 281 s without logging its first step (load,
+# compile; the timeout killed it, and its log was silent: teachers now log with GEM3D_PROGRESS=1); the PerAct policy
+# trained 2,500 of its 9,000 steps at 96 ms a step (bench_joint, alone on the GPU: 98.3 ms at batch 8, where the
+# token-grid head of d815f9d took 18.9 ms at batch 4), so a default policy does not fit a call: its three dilated
+# context convolutions on the 48^3 x 64 volume are 71% of the step's 2.5 TFLOP (XLA's cost analysis), run at ~25
+# TFLOP/s. Since then 'auto' runs dilated convolutions on interleaved sub-grids on the GPU (nn/layers.py,
+# PolicyConfig.conv_impl). Next, one call each:
+#   python3 -m benchmarks.bench_conv3d --out $OUT/bench_conv3d.md; for i in lax auto; do python3 -m
+#     benchmarks.bench_joint --preset default --methods peract --set policy.conv_impl=$i; done   (~2 min: which path)
+#   (first: cp results/gpu_state/viewshift_default.tar gpu_state/default.tar, the first call's units and curves)
+#   STATE=gpu_state/default.tar PRESET=default TASKS=meat_on_grill METHODS=gem3d BUDGET=560   (the teacher alone)
+#   STATE=gpu_state/default.tar PRESET=default TASKS=meat_on_grill METHODS=peract,gem3d       (a policy per call)
 # The older small tables were made under the preset's earlier options; to extend one, give them back (a policy
 # directory of other settings is refused):
 #   viewshift_small        STEPS=3000 POLICY_SET="policy.lr=1e-3 policy.grad_clip_norm=0 policy.trans_label_sigma=1.0
@@ -163,7 +177,7 @@ print(r.data.root, ','.join(r.data.tasks), r.collect.episodes, r.collect.height,
   for k in "${MISSING[@]}"; do
     m=(); [ "$k" = manigaussian ] && m=(--method manigaussian)
     tt=$(tmo 45); [ -n "${TEACHER_S:-}" ] && [ "$TEACHER_S" -lt "$tt" ] && tt=$TEACHER_S
-    timeout "$tt" python3 -m experiments.pretrain --preset "$PRESET" "${m[@]}" --no-eval $PRETRAIN_ARGS \
+    GEM3D_PROGRESS=1 timeout "$tt" python3 -m experiments.pretrain --preset "$PRESET" "${m[@]}" --no-eval $PRETRAIN_ARGS \
         > "$LOG/pretrain_$k.txt" 2>&1 &
     pids+=($!)
   done

@@ -16,7 +16,7 @@
 # step; 0 skips it, e.g. to share one call with other work).
 set -u
 ROWS=${ROWS:-16384x1,65536x8}
-CHUNKS=${CHUNKS:-4 8}
+CHUNKS=${CHUNKS-4 8}  # CHUNKS= (empty) skips the profile step
 NCU=${NCU:-1}
 BUDGET=${BUDGET:-560}
 OUT=${OUT:-/tmp/gpu_out}
@@ -37,7 +37,7 @@ for chunk in $CHUNKS; do
 done
 if [ "$NCU" = 1 ] && command -v ncu > /dev/null; then
   for groups in 1 8; do
-    timeout "$(cap 110 100)" ncu --target-processes all --kernel-name regex:splat_raster --launch-count 3 \
+    timeout "$(cap 110 100)" ncu --target-processes all --kernel-name regex:splat_raster --launch-count 4 \
       --section LaunchStats --section Occupancy --section WarpStateStats --section SpeedOfLight \
       python3 -m benchmarks.profile_splat --rows 65536x8 --no-tiled --bwd-groups "$groups" --reps 1 --min-reps 0 \
       --max-s 0.1 --budget-s 30 > "$W/ncu_g$groups.txt" 2>&1

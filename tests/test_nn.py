@@ -300,7 +300,40 @@ def test_fast_convs_equal_flax_convs():
         e = jnp.zeros((1, 8, 8, 8, 3)).at[0, 4, 4, 4].set(1.0)
         hit = np.abs(np.asarray(conv3d_same(e, w, "shift", d))[0]).sum(-1) > 0
         assert hit[4 - d, 4, 4] and hit[4 + d, 4, 4] and not hit[4 - 1, 4, 4] and hit.sum() == 27
+    # 's2b' (the dilated kernel as an undilated one on d^3 sub-grids) = 'lax', values and grads, on grids that d
+    # divides (d = 2 on 8) and does not (d = 3 on 8, 7 x 8 x 5: zero-padded to a multiple, then cropped)
+    xo = jax.random.normal(jax.random.key(11), (2, 7, 8, 5, 3))
+    for xx, d in ((x, 2), (x, 3), (xo, 2), (xo, 3), (x, 1)):
+        a, b = conv3d_same(xx, w, "s2b", d), conv3d_same(xx, w, "lax", d)
+        assert a.shape == b.shape == xx.shape[:4] + (4,)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)
+        ga = jax.grad(lambda u, ww: jnp.sum(jnp.sin(conv3d_same(u, ww, "s2b", d))), (0, 1))(xx, w)
+        gb = jax.grad(lambda u, ww: jnp.sum(jnp.sin(conv3d_same(u, ww, "lax", d))), (0, 1))(xx, w)
+        for u, v in zip(ga, gb):
+            np.testing.assert_allclose(np.asarray(u), np.asarray(v), atol=1e-3, rtol=1e-4)
     with pytest.raises(ValueError, match="'nope'"):
         conv3d_same(x, w, "nope")
     with pytest.raises(ValueError, match="dilation must be an int >= 1, got 0"):
         conv3d_same(x, w, "shift", 0)
+
+
+def test_bench_conv3d_tables_each_path_and_refuses_bad_flags(tmp_path, capsys):
+    """benchmarks.bench_conv3d (the head's convolution per path) at a CPU-sized shape: one row per dtype x dilation x
+    path, each timed, and argparse errors that name the bad value."""
+    import json
+
+    from benchmarks import bench_conv3d
+
+    out = tmp_path / "conv.md"
+    assert bench_conv3d.main(["--batch", "1", "--grid", "8", "--channels", "2", "--dilations", "2",
+                              "--impls", "lax,s2b", "--dtypes", "float32", "--max-s", "0.05", "--out", str(out)]) == 0
+    rows = json.loads((tmp_path / "conv.json").read_text())["rows"]
+    assert [(r["dilation"], r["impl"]) for r in rows] == [(2, "lax"), (2, "s2b")]
+    assert all(r["ms"] > 0 and r["reps"] >= 3 for r in rows)
+    assert "| float32 | 2 | s2b |" in out.read_text()
+    assert bench_conv3d.conv_flops(1, 8, 2, 2) == 2 * 512 * 27 * 4
+    for argv, name in ((["--impls", "foo"], "'foo'"), (["--dilations", "0"], "'0'"), (["--grid", "0"], "got 0")):
+        capsys.readouterr()
+        with pytest.raises(SystemExit):
+            bench_conv3d.main(argv)
+        assert name in capsys.readouterr().err

@@ -417,6 +417,12 @@ def test_token_convs_and_trans_context_are_equivariant_and_widen_the_heads_reach
         at = (0, 27, 27, 27)  # 8 voxels past the object's far corner
         diff = abs(float(head(*scene(3))[0][at]) - float(head(*empty)[0][at]))
         assert (diff > 0.0) == reach, (n, diff)
+    # the head's conv paths (PolicyConfig.conv_impl) compute one function: same parameters, same logits and u
+    outs = {impl: TranslationHead(C, Cv, 8, p, "transpose", context=3, conv_impl=impl, rngs=nnx.Rngs(4))(*scene(3))
+            for impl in ("shift", "lax", "s2b")}
+    for impl in ("lax", "s2b"):
+        for a, b in zip(outs[impl], outs["shift"]):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4, err_msg=impl)
     with pytest.raises(ValueError, match="token_convs must be an int >= 0, got -1"):
         TranslationHead(C, Cv, 8, p, "transpose", token_convs=-1, rngs=nnx.Rngs(0))
 

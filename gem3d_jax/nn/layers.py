@@ -236,21 +236,31 @@ def conv3d_same(x: jax.Array, w: jax.Array, impl: str = "auto", dilation: int = 
     """Stride-1 'SAME' 3D convolution, x (B, X, Y, Z, C_in), w (k, k, k, C_in, C_out) (nnx.Conv's layout).
 
     impl: 'lax' (``lax.conv_general_dilated``: cuDNN on GPU), 'shift' (a sum of k^3 shifted matmuls: the same
-    function, 1.5-3x faster than XLA:CPU's conv for the few-channel volumes of our small presets, measured), or
-    'auto' = 'shift' on CPU and 'lax' elsewhere. dilation: the kernel's taps lie ``dilation`` voxels apart (the
-    receptive field of a k = 3 kernel is then 2 dilation + 1 voxels per axis; 'SAME' keeps the shape).
+    function, 1.5-3x faster than XLA:CPU's conv for the few-channel volumes of our small presets, measured), 's2b'
+    (a dilated kernel as an undilated one on the dilation^3 interleaved sub-grids, space-to-batch: the same function
+    again, for convolution libraries whose dilated 3D kernels are slow; ``lax`` when dilation is 1), or 'auto' =
+    'shift' on CPU, elsewhere 's2b' for a dilated kernel and 'lax' for the rest. dilation: the kernel's taps lie
+    ``dilation`` voxels apart (the receptive field of a k = 3 kernel is then 2 dilation + 1 voxels per axis; 'SAME'
+    keeps the shape).
+
+    Why 's2b' on the GPU (our choice; benchmarks/bench_conv3d.py times the paths): the default policy preset's train
+    step, whose flops are 71% dilated convs (XLA's cost analysis), ran at ~25 TFLOP/s on an H100, and XLA's own
+    dilated conv is 3.3x (dilation 2) and 2.2x (dilation 4) slower than 's2b' on CPU at equal flops (bench_conv3d,
+    batch 2, D 16, 8 channels). Whether cuDNN's is slow too is the GPU table of that benchmark.
     """
     if not isinstance(dilation, int) or dilation < 1:
         raise ValueError(f"dilation must be an int >= 1, got {dilation!r}")
     if impl == "auto":
-        impl = "shift" if jax.default_backend() == "cpu" else "lax"
+        impl = "shift" if jax.default_backend() == "cpu" else ("s2b" if dilation > 1 else "lax")
+    if impl == "s2b":
+        return _conv3d_space_to_batch(x, w, dilation)
     if impl == "lax":
         return jax.lax.conv_general_dilated(
             x, w.astype(x.dtype), (1, 1, 1), "SAME", rhs_dilation=(dilation,) * 3,
             dimension_numbers=("NDHWC", "DHWIO", "NDHWC"),
         )
     if impl != "shift":
-        raise ValueError(f"conv3d impl must be 'auto', 'lax' or 'shift', got {impl!r}")
+        raise ValueError(f"conv3d impl must be 'auto', 'lax', 'shift' or 's2b', got {impl!r}")
     k = w.shape[0]
     lo, hi = dilation * ((k - 1) // 2), dilation * (k // 2)  # XLA's SAME padding of the dilated kernel
     X, Y, Z = x.shape[1:4]
@@ -264,6 +274,31 @@ def conv3d_same(x: jax.Array, w: jax.Array, impl: str = "auto", dilation: int = 
                 term = xp[:, d * i : d * i + X, d * j : d * j + Y, d * l : d * l + Z] @ w[i, j, l]
                 out = term if out is None else out + term
     return out
+
+
+def _conv3d_space_to_batch(x: jax.Array, w: jax.Array, d: int) -> jax.Array:
+    """conv3d_same(x, w, 'lax', d) computed as an undilated 'SAME' conv on d^3 sub-grids (odd kernels).
+
+    With 'SAME' padding of a dilated odd kernel, output voxel i reads i + d t (t = -(k-1)/2 .. (k-1)/2): only voxels
+    of its own phase i mod d, which form a sub-grid where those taps are neighbours; the sub-grid's own zero padding
+    stands for the full grid's. Each axis is zero-padded up to a multiple of d first (the padded voxels read as
+    the zeros 'SAME' would pad there) and the output cropped back. x (B, X, Y, Z, C) -> (B, X, Y, Z, C_out).
+    """
+    k = w.shape[0]
+    if d == 1 or k % 2 == 0:  # nothing to reorder / an even kernel's SAME padding is lopsided: the plain path
+        return conv3d_same(x, w, "lax", d)
+    b, X, Y, Z, c = x.shape
+    ext = [(-n) % d for n in (X, Y, Z)]
+    xp = jnp.pad(x, ((0, 0), (0, ext[0]), (0, ext[1]), (0, ext[2]), (0, 0)))
+    gx, gy, gz = [(n + e) // d for n, e in zip((X, Y, Z), ext)]
+    xs = (xp.reshape(b, gx, d, gy, d, gz, d, c).transpose(0, 2, 4, 6, 1, 3, 5, 7)
+          .reshape(b * d ** 3, gx, gy, gz, c))
+    ys = jax.lax.conv_general_dilated(xs, w.astype(x.dtype), (1, 1, 1), "SAME",
+                                      dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+    co = ys.shape[-1]
+    y = (ys.reshape(b, d, d, d, gx, gy, gz, co).transpose(0, 4, 1, 5, 2, 6, 3, 7)
+         .reshape(b, gx * d, gy * d, gz * d, co))
+    return y[:, :X, :Y, :Z]
 
 
 class Conv3D(nnx.Module):

@@ -165,6 +165,9 @@ class PolicyConfig:
     nerf_far: float = 4.0
     # --- numerics
     dtype: str = "float32"           # matmul/conv dtype: 'float32' | 'bfloat16' (params, softmax, losses: float32)
+    conv_impl: str = "auto"          # the translation head's 3D convs (nn.layers.conv3d_same): 'auto' (shifted
+                                     # matmuls on CPU, XLA's conv elsewhere) | 'lax' | 'shift' | 's2b' (a dilated
+                                     # conv as an undilated one on interleaved sub-grids); one function, any path
 
     # The domain of every field (gem3d_jax.config): angles in degrees within [0, 180], widths and counts >= 1.
     _domains = dict(
@@ -190,7 +193,7 @@ class PolicyConfig:
         mg_dyna_weight=WEIGHT, mg_dyna_warmup_frac=FRACTION, mg_scale_max=number(0.0, 1.0, lo_open=True),
         nerf_rays=count(), nerf_coarse=count(2), nerf_fine=count(0), nerf_fine_depth=count(0),
         nerf_near=number(0.0, lo_open=True), nerf_far=number(0.0, lo_open=True),
-        dtype=one_of(*DTYPES))
+        dtype=one_of(*DTYPES), conv_impl=one_of("auto", "lax", "shift", "s2b"))
 
     def __post_init__(self):
         if self.distill_voxels and self.distill not in TEACHER_MODES:

@@ -99,7 +99,7 @@ class TranslationHead(nnx.Module):
 
     def __init__(self, token_dim: int, voxel_dim: int, final_dim: int, patch: int, upsample: str = "peract", *,
                  token_convs: int = 0, lang_dim: int = 0, context: int = 0, tokens: bool = True, dtype=jnp.float32,
-                 rngs: nnx.Rngs):
+                 conv_impl: str = "auto", rngs: nnx.Rngs):
         if upsample not in ("peract", "transpose", "conv_transpose"):
             raise ValueError(f"upsample must be 'peract', 'transpose' or 'conv_transpose', got {upsample!r}")
         for name, v in (("token_convs", token_convs), ("lang_dim", lang_dim), ("context", context)):
@@ -110,7 +110,7 @@ class TranslationHead(nnx.Module):
                              f"token_convs, got lang_dim={lang_dim!r}, token_convs={token_convs!r}")
         self.patch, self.upsample, self.tokens = int(patch), upsample, bool(tokens)
         self.token_convs = nnx.List([Conv3D(token_dim, token_dim, 3, dtype=dtype, kernel_init=fan_in_uniform,
-                                            rngs=rngs) for _ in range(token_convs)])
+                                            impl=conv_impl, rngs=rngs) for _ in range(token_convs)])
         k = (patch,) * 3
         in_dim = voxel_dim + (final_dim if tokens else 0)
         if not tokens:
@@ -121,16 +121,18 @@ class TranslationHead(nnx.Module):
         else:
             # 'conv_transpose' (ours): PerAct's first up-conv stays, on the token grid (k = 3: each token sees its 26
             # neighbours, i.e. +-p voxels of context, at G^3 cost), the rest is the transposed conv
-            self.up_c = (Conv3D(token_dim, token_dim, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+            self.up_c = (Conv3D(token_dim, token_dim, 3, dtype=dtype, kernel_init=fan_in_uniform, impl=conv_impl,
+                                 rngs=rngs)
                          if upsample == "conv_transpose" else None)
             # ConvTranspose k = s = p as matmul + depth-to-space (same function; fast on XLA:CPU too)
             self.up_t = PatchConvTranspose3D(token_dim, final_dim, patch, dtype=dtype, kernel_init=fan_in_uniform,
                                              rngs=rngs)
-        # full-resolution convs: layers.Conv3D (lax conv on GPU, shifted matmuls on CPU: the same function)
-        self.final = Conv3D(in_dim, voxel_dim, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+        # full-resolution convs: layers.Conv3D (conv3d_same: shifted matmuls on CPU, XLA's conv elsewhere, dilated
+        # ones on interleaved sub-grids; conv_impl picks one; the same function)
+        self.final = Conv3D(in_dim, voxel_dim, 3, dtype=dtype, kernel_init=fan_in_uniform, impl=conv_impl, rngs=rngs)
         self.context = nnx.List([Conv3D(voxel_dim, voxel_dim, 3, dtype=dtype, kernel_init=fan_in_uniform,
-                                        dilation=2 ** i, rngs=rngs) for i in range(context)])
-        self.trans = Conv3D(voxel_dim, 1, 3, dtype=dtype, kernel_init=fan_in_uniform, rngs=rngs)
+                                        dilation=2 ** i, impl=conv_impl, rngs=rngs) for i in range(context)])
+        self.trans = Conv3D(voxel_dim, 1, 3, dtype=dtype, kernel_init=fan_in_uniform, impl=conv_impl, rngs=rngs)
         z = nnx.initializers.zeros_init()
         self.film = (nnx.Linear(lang_dim, 2 * in_dim, kernel_init=z, bias_init=z, rngs=rngs)
                      if lang_dim else None)

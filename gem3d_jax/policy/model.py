@@ -100,7 +100,7 @@ class PolicyModel(nnx.Module):
             self.trans_head = TranslationHead(C, Cv, cfg.final_dim, cfg.patch, cfg.upsample,
                                               token_convs=cfg.token_convs, lang_dim=self._film_dim(cfg),
                                               context=cfg.trans_context, tokens=cfg.trans_tokens, dtype=dt,
-                                              rngs=rngs)
+                                              conv_impl=cfg.conv_impl, rngs=rngs)
             feat = 4 * Cv + 4 * C + 4 * Cv + (2 * C + Cv if cfg.local_head else 0)
             self.mlp = ActionMLP(feat, cfg.head_hidden, cfg.action_final_dim or cfg.final_dim, 3 * cfg.rot_bins + 4,
                                  norm=cfg.head_norm, dtype=dt, rngs=rngs)
