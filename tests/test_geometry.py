@@ -616,3 +616,27 @@ def test_chamfer_65k_never_materialises_pairs():
     if mem is None:  # pragma: no cover - backend without memory analysis
         pytest.skip("no memory analysis on this backend")
     assert mem.temp_size_in_bytes < 64 * 2**20
+
+
+def test_yaw_readability_helpers_recover_a_bars_axis():
+    """benchmarks.yaw_readability: the principal axis of a thin bar's points, of their voxel centroids and (coarser)
+    of the occupied voxels' centres, at the bar's yaw mod 180 deg; fold() maps angles into (-90, 90] deg."""
+    from benchmarks.yaw_readability import axis_angle, fold, voxel_points
+
+    rng = np.random.default_rng(0)
+    for yaw in np.deg2rad([-80.0, -30.0, 0.0, 25.0, 60.0, 89.0]):
+        t = rng.uniform(-0.035, 0.035, 200)
+        w = rng.uniform(-0.009, 0.009, 200)
+        d = np.array([np.cos(yaw), np.sin(yaw)])
+        n = np.array([-d[1], d[0]])
+        xy = 0.1 + t[:, None] * d + w[:, None] * n
+        pts = np.concatenate([xy, np.full((200, 1), 0.1)], 1)
+        for est, tol in ((axis_angle(xy), 2.0), (axis_angle(voxel_points(pts, np.zeros(3), np.ones(3) * 0.64, 32)[0][:, :2]), 10.0)):
+            err = abs(np.degrees(fold(np.asarray(est - yaw))))
+            assert err < tol, (np.degrees(yaw), err)
+    cen, ctr = voxel_points(np.array([[0.01, 0.01, 0.01], [0.015, 0.005, 0.01], [0.03, 0.01, 0.01]]), np.zeros(3),
+                            np.ones(3), 50)
+    np.testing.assert_allclose(cen, [[0.0125, 0.0075, 0.01], [0.03, 0.01, 0.01]])
+    np.testing.assert_allclose(ctr, [[0.01, 0.01, 0.01], [0.03, 0.01, 0.01]])
+    assert np.isnan(axis_angle(np.zeros((1, 2))))
+    np.testing.assert_allclose(np.degrees(fold(np.deg2rad(np.array([91.0, -90.0, 180.0])))), [-89.0, 90.0, 0.0], atol=1e-9)

@@ -595,3 +595,33 @@ def test_action_final_dim_widens_only_the_action_mlp(cfg):
     assert shapes(wide) == shapes(base)  # the translation head is unchanged
     with pytest.raises(ValueError, match="action_final_dim"):
         dataclasses.replace(cfg, action_final_dim=-1)
+
+
+def test_rot_crop_reads_d0_around_the_target_voxel(cfg, batch):
+    """PolicyConfig.rot_crop = r: the MLP's extra input is d0's (2r+1)^3 block centred on the target voxel (zeros past
+    the grid's faces), flattened; at training the label voxel (teacher forcing), at inference the heatmap's arg-max;
+    the rotation it predicts depends on which voxel that is."""
+    c = cfg.replace(rot_crop=1, distill="none")
+    model = PolicyModel(c, rngs=nnx.Rngs(0))
+    D, Cv = c.D, c.voxel_dim
+    d0 = jax.random.normal(jax.random.key(3), (2, D, D, D, Cv))
+    idx = jnp.asarray([[5, 6, 7], [0, D - 1, 3]], jnp.int32)  # inside; on two faces
+    got = np.asarray(model._crop_features(idx, d0)).reshape(2, 3, 3, 3, Cv)
+    ref = np.zeros((2, 3, 3, 3, Cv), np.float32)
+    dn = np.asarray(d0)
+    for b in range(2):
+        for a, i in enumerate(range(-1, 2)):
+            for e, j in enumerate(range(-1, 2)):
+                for f, k in enumerate(range(-1, 2)):
+                    p = np.asarray(idx[b]) + (i, j, k)
+                    if np.all((p >= 0) & (p < D)):
+                        ref[b, a, e, f] = dn[b, p[0], p[1], p[2]]
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+    out = model(*obs_args(batch))  # arg-max target
+    assert out.rot.shape == (B, 3, 72) and np.all(np.isfinite(np.asarray(out.rot)))
+    far = jnp.zeros((B, 3), jnp.int32)  # a corner voxel, away from the scene's points
+    forced = model(*obs_args(batch), trans_idx=far)
+    assert float(jnp.max(jnp.abs(forced.rot - out.rot))) > 1e-5
+    np.testing.assert_array_equal(np.asarray(forced.trans), np.asarray(out.trans))  # the heatmap does not read it
+    with pytest.raises(Exception, match="rot_crop"):
+        cfg.replace(rot_crop=-1)

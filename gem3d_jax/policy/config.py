@@ -112,6 +112,10 @@ class PolicyConfig:
     pos_encoding: str = "learned"    # 'learned' (PerAct) | 'fourier' (+ fixed 3D Fourier features of the token centres)
     decoder_residual: bool = False   # Perceiver IO's decoder query residual: x_{t+1} = tokens + cross-attn (PerAct: off)
     local_head: bool = False         # the MLP also reads x_t, x_{t+1} and u at the translation target (PerAct: pooled only)
+    rot_crop: int = 0                # r > 0: the MLP also reads d0's (2r+1)^3 voxels around the translation target,
+                                     # flattened (ours; PerAct: pooled only): the grasped part's local shape, e.g. a
+                                     # lever's direction, which the pooled features blur (model.py). Measured
+                                     # (tiny, turn_tap, 128x128, 3,000 steps, r = 2): yaw fit 10% against 22%; off
     trans_weight: float = 1.0        # PerAct loss weights: all 1
     rot_weight: float = 1.0
     grip_weight: float = 1.0
@@ -180,6 +184,7 @@ class PolicyConfig:
         lang_film=FLAG, trans_context=count(0, 6), trans_tokens=FLAG, film_proprio=FLAG, time_features=count(0, 8), rot_res_deg=ROT_RES,
         spatial_softmax_temp=number(0.0, lo_open=True), head_norm=one_of(*FEATURE_NORMS), token_norm=FLAG, voxel_moments=FLAG,
         pos_init_std=number(0.0), pos_encoding=one_of("learned", "fourier"), decoder_residual=FLAG, local_head=FLAG,
+        rot_crop=count(0, 8),
         trans_weight=WEIGHT, rot_weight=WEIGHT, grip_weight=WEIGHT, coll_weight=WEIGHT,
         distill=one_of(*DISTILL_MODES), teacher_dim=count(), distill_voxels=WEIGHT, lambda_schedule=seq(WEIGHT),
         total_steps=count(), lr=LR,

@@ -101,7 +101,8 @@ class PolicyModel(nnx.Module):
                                               token_convs=cfg.token_convs, lang_dim=self._film_dim(cfg),
                                               context=cfg.trans_context, tokens=cfg.trans_tokens, dtype=dt,
                                               conv_impl=cfg.conv_impl, rngs=rngs)
-            feat = 4 * Cv + 4 * C + 4 * Cv + (2 * C + Cv if cfg.local_head else 0)
+            feat = (4 * Cv + 4 * C + 4 * Cv + (2 * C + Cv if cfg.local_head else 0)
+                    + (2 * cfg.rot_crop + 1) ** 3 * Cv * (cfg.rot_crop > 0))
             self.mlp = ActionMLP(feat, cfg.head_hidden, cfg.action_final_dim or cfg.final_dim, 3 * cfg.rot_bins + 4,
                                  norm=cfg.head_norm, dtype=dt, rngs=rngs)
         else:
@@ -144,8 +145,12 @@ class PolicyModel(nnx.Module):
             if self.voxel_proj is not None:
                 z_vox = self.voxel_proj(u.astype(jnp.float32))
             feats = pooled_features([d0, x_grid, u], T)
-            if cfg.local_head:
-                feats = jnp.concatenate([feats, self._local_features(trans, trans_idx, enc["x_t"], x_next, u)], -1)
+            if cfg.local_head or cfg.rot_crop:
+                idx = self._target_voxel(trans, trans_idx)
+                if cfg.local_head:
+                    feats = jnp.concatenate([feats, self._local_features(idx, enc["x_t"], x_next, u)], -1)
+                if cfg.rot_crop:
+                    feats = jnp.concatenate([feats, self._crop_features(idx, d0)], -1)
             o = self.mlp(feats, update_stats)
             R = cfg.rot_bins
             rot = o[:, : 3 * R].reshape(b, 3, R)
@@ -166,15 +171,28 @@ class PolicyModel(nnx.Module):
         proprio = cfg.proprio_dim + 2 * cfg.time_features
         return (cfg.token_dim + (proprio if cfg.film_proprio else 0)) if cfg.lang_film else 0
 
-    def _local_features(self, trans, trans_idx, x_t, x_next, u) -> jax.Array:
-        """[x_t token, x_{t+1} token, u voxel] at the translation target -> (B, 2 C + C_v) float32. The target is
-        ``trans_idx`` or the heatmap's arg-max (no gradient flows through the choice)."""
-        cfg = self.cfg
-        b, D = trans.shape[0], cfg.D
+    def _target_voxel(self, trans, trans_idx) -> jax.Array:
+        """The translation target (B, 3) int32 where the local features are read: ``trans_idx`` (training: the label
+        voxel, teacher forcing) or the heatmap's arg-max (inference; no gradient flows through the choice)."""
+        b, D = trans.shape[0], self.cfg.D
         if trans_idx is None:
             flat = jnp.argmax(jax.lax.stop_gradient(trans).reshape(b, -1), axis=-1)
             trans_idx = jnp.stack([flat // (D * D), (flat // D) % D, flat % D], axis=-1)
-        idx = jnp.clip(trans_idx.astype(jnp.int32), 0, D - 1)
+        return jnp.clip(trans_idx.astype(jnp.int32), 0, D - 1)
+
+    def _crop_features(self, idx, d0) -> jax.Array:
+        """d0's (2r+1)^3 voxels centred on idx (B, 3) (zeros past the grid's faces), flattened -> (B, (2r+1)^3 C_v)
+        float32 (``PolicyConfig.rot_crop`` = r). Unlike the pooled features it keeps where in the neighbourhood each
+        occupied voxel lies: a lever's direction across the 3-4 voxels it fills (benchmarks/yaw_readability.py)."""
+        r = self.cfg.rot_crop
+        k = 2 * r + 1
+        pad = jnp.pad(d0.astype(jnp.float32), ((0, 0), (r, r), (r, r), (r, r), (0, 0)))
+        crop = jax.vmap(lambda v, i: jax.lax.dynamic_slice(v, (i[0], i[1], i[2], 0), (k, k, k, v.shape[-1])))(pad, idx)
+        return crop.reshape(crop.shape[0], -1)
+
+    def _local_features(self, idx, x_t, x_next, u) -> jax.Array:
+        """[x_t token, x_{t+1} token, u voxel] at the translation target idx (B, 3) -> (B, 2 C + C_v) float32."""
+        cfg = self.cfg
         g = idx // cfg.patch
         tok = (g[:, 0] * cfg.grid + g[:, 1]) * cfg.grid + g[:, 2]  # C-order token index (ObservationEncoder)
         pick = jax.vmap(lambda x, i: x[i])

@@ -299,7 +299,7 @@ def compute_loss(params, rest, teacher_state, batch: Mapping[str, jax.Array], ke
     use_dropout = cfg.input_dropout > 0 or cfg.attn_dropout > 0
     out = model(batch["rgb"], batch["points"], batch["valid"], batch["proprio"], batch["lang_ids"],
                 batch["lang_mask"], key=key_drop if use_dropout else None,
-                trans_idx=labels.trans_idx if cfg.local_head else None, update_stats=True)
+                trans_idx=labels.trans_idx if (cfg.local_head or cfg.rot_crop) else None, update_stats=True)
     _, _, new_rest = nnx.split(model, nnx.Param, ...)
     metrics = _action_terms(out, labels, batch, cfg)
     lam = distill_lambda(step, cfg.total_steps, cfg.lambda_schedule)
