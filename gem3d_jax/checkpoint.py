@@ -77,7 +77,9 @@ def read_config_dict(workdir: str) -> dict | None:
 
 # Fields a resumed run may change: where it lives, how many devices it spreads over, and the CPU compile level
 # (XLA's optimisation level changes speed and float rounding, not what is computed).
-RESUME_IGNORE = ("workdir", "train.devices", "train.fast_compile")
+# fields a run may change on resume: where it runs and how it compiles, not what it computes (policy.conv_impl: the
+# same convolution by another path, e.g. a CPU-started run resumed on a GPU)
+RESUME_IGNORE = ("workdir", "train.devices", "train.fast_compile", "policy.conv_impl")
 
 
 def check_config(workdir: str, cfg, ignore: Sequence[str] = ()) -> None:

@@ -33,6 +33,12 @@ def test_old_config_json_files_read_into_todays_schemas():
     ckpt_lib.check_config(os.path.join(FIX, "policy"), flipped, ignore=ckpt_lib.RESUME_IGNORE)
     with pytest.raises(ckpt_lib.ConfigMismatchError, match="train.fast_compile"):
         ckpt_lib.check_config(os.path.join(FIX, "policy"), flipped, ignore=("workdir",))
+    # so may the head's convolution path (the same function), but not the head itself
+    other = dataclasses.replace(pol, policy=pol.policy.replace(conv_impl="s2b"))
+    ckpt_lib.check_config(os.path.join(FIX, "policy"), other, ignore=ckpt_lib.RESUME_IGNORE)
+    with pytest.raises(ckpt_lib.ConfigMismatchError, match="policy.rot_crop"):
+        ckpt_lib.check_config(os.path.join(FIX, "policy"), dataclasses.replace(pol, policy=pol.policy.replace(
+            rot_crop=1)), ignore=ckpt_lib.RESUME_IGNORE)
 
 
 def test_old_pretraining_export_restores_and_runs():
