@@ -75,10 +75,9 @@ def read_config_dict(workdir: str) -> dict | None:
         return json.load(f)
 
 
-# Fields a resumed run may change: where it lives, how many devices it spreads over, and the CPU compile level
-# (XLA's optimisation level changes speed and float rounding, not what is computed).
-# fields a run may change on resume: where it runs and how it compiles, not what it computes (policy.conv_impl: the
-# same convolution by another path, e.g. a CPU-started run resumed on a GPU)
+# Fields a resumed run may change: where it lives, how many devices it spreads over, the CPU compile level (XLA's
+# optimisation level changes speed and float rounding, not what is computed) and the policy head's convolution path
+# (the same convolution computed another way, e.g. a run started on a CPU resumed on a GPU).
 RESUME_IGNORE = ("workdir", "train.devices", "train.fast_compile", "policy.conv_impl")
 
 

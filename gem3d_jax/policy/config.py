@@ -170,8 +170,8 @@ class PolicyConfig:
     # --- numerics
     dtype: str = "float32"           # matmul/conv dtype: 'float32' | 'bfloat16' (params, softmax, losses: float32)
     conv_impl: str = "auto"          # the translation head's 3D convs (nn.layers.conv3d_same): 'auto' (shifted
-                                     # matmuls on CPU, XLA's conv elsewhere) | 'lax' | 'shift' | 's2b' (a dilated
-                                     # conv as an undilated one on interleaved sub-grids); one function, any path
+                                     # matmuls on CPU; elsewhere XLA's conv, dilated ones on interleaved sub-grids)
+                                     # | 'lax' | 'shift' | 's2b'; one function by any path (a resumed run may change it)
 
     # The domain of every field (gem3d_jax.config): angles in degrees within [0, 180], widths and counts >= 1.
     _domains = dict(
