@@ -15,6 +15,7 @@ method in turn (after ``--warmup`` untimed steps), and each method's median is r
 
     python -m benchmarks.bench_joint --preset tiny --steps 5          # CPU, ~1 min (the smoke test)
     GEM3D_COMMIT=<hash> python -m benchmarks.bench_joint --preset default --out $OUT/bench_joint_default.md   # GPU
+    python -m benchmarks.bench_joint --preset default --methods peract --set policy.conv_impl=lax   # one option's cost
 """
 
 from __future__ import annotations
