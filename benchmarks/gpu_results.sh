@@ -35,7 +35,9 @@
 # EPISODES / VAL_EPISODES / MAX_KEYFRAMES / STEPS (the table's defaults), POLICY_SET ("policy.lr=1e-2 ...": --set), NAME, BUDGET (seconds for the whole command, 560),
 # PRETRAIN_ARGS (overrides for both pretraining runs), TEACHER_S (at most this many seconds of pretraining in this call:
 # the rest of the call goes to the table's units that need no teacher; the teacher resumes next call), TEACHER_BG
-# (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared), GUESS_S (cost assumed for a unit never timed, 240), GUESS_EVAL_S (the same for an evaluation, 40), COMMIT,
+# (1: the missing teachers train in the background, beside the table's units that need none; one GPU shared; at
+# PRESET=default the nine scenes' collection and the teacher's compile beside a policy did not fit one call: train
+# that teacher alone), GUESS_S (cost assumed for a unit never timed, 240), GUESS_EVAL_S (the same for an evaluation, 40), COMMIT,
 # PARALLEL (1; N: N tables side by side on the one GPU over disjoint groups of the tasks, or of the methods with
 # PARALLEL_BY=methods (the multi-task protocol's only split), sharing one units folder, each with
 # 0.9/N of its memory, planning every unit at COST_SCALE times its timed cost (default PARALLEL). First GPU call
