@@ -34,14 +34,19 @@ def axis_angle(xy: np.ndarray) -> float:
 
 
 def fold(a: np.ndarray) -> np.ndarray:
-    """Angles (rad) folded into (-pi/2, pi/2] (mod pi)."""
-    return np.pi / 2 - np.mod(np.pi / 2 - a, np.pi)
+    """Angles (rad) folded into (-pi/2, pi/2] (mod pi): the grasp's ``envs.tasks.grasp.fold_yaw``."""
+    from envs.tasks.grasp import fold_yaw
+
+    return np.asarray(fold_yaw(np.asarray(a, np.float64)))
 
 
 def voxel_points(pts: np.ndarray, lo: np.ndarray, hi: np.ndarray, D: int) -> tuple[np.ndarray, np.ndarray]:
-    """(centroids (M, 3), centres (M, 3)) of the occupied voxels of a D^3 grid over [lo, hi]."""
+    """(centroids (M, 3), centres (M, 3)) of the occupied voxels of a D^3 grid over [lo, hi] (the policy's voxel
+    indices: ``geometry.voxel_coords``)."""
+    from gem3d_jax import geometry as geo
+
     size = (hi - lo) / D
-    ijk = np.clip(np.floor((pts - lo) / size).astype(int), 0, D - 1)
+    ijk = np.asarray(geo.voxel_coords(np.asarray(pts, np.float32), np.stack([lo, hi]), D)[0])
     keys, inv = np.unique(ijk, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     cen = np.zeros((len(keys), 3))
@@ -70,6 +75,7 @@ def main(argv=None) -> int:
 
     from envs import episodes as ep_lib
     from experiments import configs
+    from gem3d_jax import geometry as geo
 
     bounds = np.asarray(configs.policy_preset(a.preset).policy.bounds, np.float64)
     lo, hi = bounds[:3], bounds[3:]
@@ -81,15 +87,11 @@ def main(argv=None) -> int:
     for p in paths:
         z = np.load(p, allow_pickle=False)
         res = z["rgb"].shape[2:4]
-        depth = z["depth"][0, 0].astype(np.float64) * ep_lib.DEPTH_SCALE
-        K, c2w = z["K"][0].astype(np.float64), z["cam2world"][0].astype(np.float64)
-        v, u = np.nonzero(depth > 0)
-        d = depth[v, u]
-        cam = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * d, (v + 0.5 - K[1, 2]) / K[1, 1] * d, d], -1)
-        world = cam @ c2w[:3, :3].T + c2w[:3, 3]
+        # the first stored frame of the front camera, back-projected as the policy's observation is
+        pw, valid = geo.backproject(ep_lib.decode_depth(z["depth"][0, 0]), z["K"][0], z["cam2world"][0])
+        world = np.asarray(pw, np.float64)[np.asarray(valid)]
         g = z["expert_pos"][1].astype(np.float64)  # the grasp keyframe: the TCP on the handle's hinge axis
-        q = z["expert_quat"][1].astype(np.float64)
-        yaw = np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+        yaw = float(geo.quat_yaw(z["expert_quat"][1]))
         near = (np.hypot(world[:, 0] - g[0], world[:, 1] - g[1]) < a.radius) & (np.abs(world[:, 2] - g[2]) < a.dz)
         pts = world[near]
         labels.append(yaw)
