@@ -244,9 +244,10 @@ def conv3d_same(x: jax.Array, w: jax.Array, impl: str = "auto", dilation: int = 
     keeps the shape).
 
     Why 's2b' on the GPU (our choice; benchmarks/bench_conv3d.py times the paths): the default policy preset's train
-    step, whose flops are 71% dilated convs (XLA's cost analysis), ran at ~25 TFLOP/s on an H100, and XLA's own
-    dilated conv is 3.3x (dilation 2) and 2.2x (dilation 4) slower than 's2b' on CPU at equal flops (bench_conv3d,
-    batch 2, D 16, 8 channels). Whether cuDNN's is slow too is the GPU table of that benchmark.
+    step, whose flops are 71% dilated convs (XLA's cost analysis), ran at ~25 TFLOP/s on an H100, and on CPU XLA's
+    own conv takes 2.6-2.9x longer dilated than undilated at equal flops, 4.2x (dilation 2) and 3.3x (dilation 4)
+    longer than 's2b' (benchmarks/logs/bench_conv3d_cpu.md: batch 2, D 16, 8 channels). Whether cuDNN's dilated
+    path is slow too is the GPU table of that benchmark.
     """
     if not isinstance(dilation, int) or dilation < 1:
         raise ValueError(f"dilation must be an int >= 1, got {dilation!r}")
